@@ -1,0 +1,47 @@
+"""The project's exception tree, drawn once.
+
+    KinRTError                      every error we raise on purpose
+    ├── BundleError                 a bundle file is missing, altered, or the wrong version
+    ├── CheckpointError             a checkpoint cannot be read or is not a KinRT checkpoint
+    ├── ExportError                 export refused or parity failed
+    ├── ObservationError            an observation does not match what the policy expects
+    ├── RobotMismatchError          a bundle does not fit the robot (joints, dims, rate)
+    ├── ConfigError                 a config file (motor table, ...) is invalid
+    └── SafetyError                 the safety layer refused to let anything through
+
+``firmware_bridge`` keeps its own tree under ``firmware_bridge.errors`` because
+it knows nothing of models, but its root also derives from ``KinRTError`` so
+the CLI can print every failure the same way.
+"""
+
+
+class KinRTError(Exception):
+    """Base of every error raised on purpose; the CLI prints its message and exits non-zero."""
+
+
+class BundleError(KinRTError):
+    pass
+
+
+class CheckpointError(KinRTError):
+    pass
+
+
+class ExportError(KinRTError):
+    pass
+
+
+class ObservationError(KinRTError):
+    pass
+
+
+class RobotMismatchError(KinRTError):
+    pass
+
+
+class ConfigError(KinRTError):
+    pass
+
+
+class SafetyError(KinRTError):
+    pass
