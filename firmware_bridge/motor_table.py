@@ -1,0 +1,279 @@
+"""The motor table: which motor drives which joint, and the limits the bridge enforces.
+
+A table is a TOML file (see the shipped ``firmware_bridge/motors.toml``):
+``[bus]`` (bitrate, motor-side TIMEOUT), ``[bridge]`` (watchdog, enable and
+shutdown settings), optional ``[models.NAME]`` mapping ranges, and one
+``[[motor]]`` per joint in the robot's joint order. It is validated on load;
+a wrong file raises one ``MotorTableError`` naming the file, the entry and
+the field.
+
+Units: ``lower``/``upper``/``rest``/``max_velocity`` are joint units (rad, or
+metres of finger travel for a gripper); ``kp``/``kd``, ``max_tracking_error``
+and ``park_tolerance`` are motor units, the same meaning on every motor. ``motor = direction * scale * joint + zero_offset``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from firmware_bridge.errors import MotorTableError
+from firmware_bridge.protocol import KD_MAX, KP_MAX, POS_VEL_BASE, REGISTER_ID, VEL_BASE, MappingRanges
+
+# Factory mapping ranges (PMAX rad, VMAX rad/s, TMAX Nm); the bus reads the
+# registers back at start and refuses a motor whose registers disagree.
+MOTOR_MODELS: dict[str, MappingRanges] = {
+    "DM4310": MappingRanges(12.5, 30.0, 10.0),
+    "DM4340": MappingRanges(12.5, 10.0, 28.0),
+    "DM6006": MappingRanges(12.5, 45.0, 20.0),
+    "DM3507": MappingRanges(12.5, 50.0, 5.0),
+}
+
+
+@dataclass(frozen=True)
+class JointMotor:
+    joint: str
+    channel: str | None  # None: the channel the robot is opened on (``--robot``)
+    motor_id: int  # command id
+    master_id: int  # feedback id
+    model: str
+    ranges: MappingRanges
+    direction: int  # +1 or -1
+    zero_offset: float  # motor rad at joint zero
+    scale: float  # motor rad per joint unit (1 for revolute joints, rad/m for a gripper)
+    kp: float  # Nm/rad, motor side
+    kd: float  # Nm*s/rad, motor side
+    lower: float  # host soft limit, joint units
+    upper: float
+    max_velocity: float  # host rate limit, joint units/s
+    rest: float  # park pose, joint units
+    max_tracking_error: float  # motor rad; |measured - setpoint| beyond this trips (stuck, overloaded)
+    park_tolerance: float  # motor rad; parked when |measured - rest| is within this
+
+    def to_motor(self, q: float) -> float:
+        return self.direction * self.scale * q + self.zero_offset
+
+    def to_joint(self, p: float) -> float:
+        return (p - self.zero_offset) / (self.direction * self.scale)
+
+    def velocity_to_motor(self, v: float) -> float:
+        return self.direction * self.scale * v
+
+    def velocity_to_joint(self, v: float) -> float:
+        return v / (self.direction * self.scale)
+
+    def label(self, default_channel: str | None = None) -> str:
+        """How messages name this motor: ``left_joint3 (id 0x03 on can0)``."""
+        return f"{self.joint} (id 0x{self.motor_id:02X} on {self.channel or default_channel or 'the robot channel'})"
+
+
+@dataclass(frozen=True)
+class BridgeSettings:
+    """Watchdog, enable and shutdown settings (the ``[bridge]`` section)."""
+
+    max_missed_replies: int = 1  # consecutive missed replies tolerated; one more trips
+    max_feedback_age_ms: float = 100.0  # wall-clock bound on any motor's last reply
+    max_tracking_error: float = 0.5  # motor rad; default for motors that do not set their own
+    enable_ramp_s: float = 0.5  # gains ramp from 0 to kp/kd over this time
+    park_speed: float = 0.5  # fraction of each joint's max_velocity used when parking
+    park_tolerance: float = 0.05  # motor rad; default for motors that do not set their own
+    park_timeout_s: float = 10.0  # parking that takes longer falls back to damping
+    damping_kd: float = 1.0  # Nm*s/rad used in damping (kp = 0)
+    damping_s: float = 2.0  # how long damping lasts before the motors are disabled
+
+
+@dataclass(frozen=True)
+class MotorTable:
+    motors: tuple[JointMotor, ...]
+    bitrate: int
+    motor_timeout_ms: float  # written to RID 9 TIMEOUT at start
+    bridge: BridgeSettings
+    source: str
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        return tuple(m.joint for m in self.motors)
+
+    def motor(self, joint: str) -> JointMotor:
+        for m in self.motors:
+            if m.joint == joint:
+                return m
+        raise MotorTableError(f"{self.source}: no motor drives joint {joint!r}; joints: {', '.join(self.joints)}")
+
+    @classmethod
+    def load(cls, path: str | Path) -> MotorTable:
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as err:
+            raise MotorTableError(f"cannot read motor table {path}: {err.strerror}") from None
+        return cls.from_toml(text, source=str(path))
+
+    @classmethod
+    def default(cls) -> MotorTable:
+        text = resources.files("firmware_bridge").joinpath("motors.toml").read_text()
+        return cls.from_toml(text, source="firmware_bridge/motors.toml")
+
+    @classmethod
+    def from_toml(cls, text: str, source: str = "<motor table>") -> MotorTable:
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise MotorTableError(f"{source}: not valid TOML: {err}") from None
+        return _parse(data, source)
+
+
+# --- validation ------------------------------------------------------------------------------------------
+
+_BUS_FIELDS = {"bitrate": 1_000_000, "motor_timeout_ms": 100.0}
+_MOTOR_REQUIRED = ("joint", "motor_id", "master_id", "model", "kp", "kd", "lower", "upper", "max_velocity")
+_MOTOR_OPTIONAL = {
+    "channel": None,
+    "direction": 1,
+    "zero_offset": 0.0,
+    "scale": 1.0,
+    "rest": None,
+    "max_tracking_error": None,
+    "park_tolerance": None,
+}
+
+
+class _Where:
+    """Builds the one error message: file, entry, field, what is wrong."""
+
+    def __init__(self, source: str, entry: str):
+        self.source, self.entry = source, entry
+
+    def fail(self, field: str, problem: str) -> MotorTableError:
+        return MotorTableError(f"{self.source}: {self.entry}.{field}: {problem}")
+
+    def number(self, table: dict, field: str, *, lo=-math.inf, hi=math.inf, lo_open=False, integer=False):
+        value = table[field]
+        kind = "an integer" if integer else "a number"
+        if isinstance(value, bool) or not isinstance(value, int if integer else (int, float)):
+            raise self.fail(field, f"must be {kind}, got {value!r}")
+        if not math.isfinite(value) or value < lo or value > hi or (lo_open and value == lo):
+            bound = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+            raise self.fail(field, f"must lie in {bound}, got {value!r}")
+        return value if integer else float(value)
+
+
+def _check_keys(where: _Where, table: Any, known: set[str], required: tuple[str, ...] = ()) -> dict:
+    if not isinstance(table, dict):
+        raise MotorTableError(f"{where.source}: {where.entry} must be a table, got {table!r}")
+    for key in table:
+        if key not in known:
+            raise where.fail(key, f"unknown field; known fields: {', '.join(sorted(known))}")
+    for key in required:
+        if key not in table:
+            raise where.fail(key, "missing (required)")
+    return table
+
+
+def _parse(data: dict, source: str) -> MotorTable:
+    _check_keys(_Where(source, "file"), data, {"bus", "bridge", "models", "motor"}, ("motor",))
+
+    where = _Where(source, "bus")
+    bus = {**_BUS_FIELDS, **_check_keys(where, data.get("bus", {}), set(_BUS_FIELDS))}
+    bitrate = where.number(bus, "bitrate", lo=10_000, hi=8_000_000, integer=True)
+    timeout_ms = where.number(bus, "motor_timeout_ms", lo=0.05, hi=200_000.0)
+
+    where = _Where(source, "bridge")
+    defaults = {f.name: f.default for f in fields(BridgeSettings)}
+    raw = {**defaults, **_check_keys(where, data.get("bridge", {}), set(defaults))}
+    bridge = BridgeSettings(
+        max_missed_replies=where.number(raw, "max_missed_replies", lo=0, hi=100, integer=True),
+        max_feedback_age_ms=where.number(raw, "max_feedback_age_ms", lo=0, hi=10_000, lo_open=True),
+        max_tracking_error=where.number(raw, "max_tracking_error", lo=0, lo_open=True),
+        enable_ramp_s=where.number(raw, "enable_ramp_s", lo=0, hi=60),
+        park_speed=where.number(raw, "park_speed", lo=0, hi=1, lo_open=True),
+        park_tolerance=where.number(raw, "park_tolerance", lo=0, lo_open=True),
+        park_timeout_s=where.number(raw, "park_timeout_s", lo=0, hi=600, lo_open=True),
+        damping_kd=where.number(raw, "damping_kd", lo=0, hi=KD_MAX, lo_open=True),
+        damping_s=where.number(raw, "damping_s", lo=0, hi=60),
+    )
+
+    models = dict(MOTOR_MODELS)
+    for name, spec in _check_keys(_Where(source, "models"), data.get("models", {}), set(data.get("models", {}))).items():
+        where = _Where(source, f"models.{name}")
+        _check_keys(where, spec, {"pmax", "vmax", "tmax"}, ("pmax", "vmax", "tmax"))
+        models[name] = MappingRanges(*(where.number(spec, f, lo=0, lo_open=True) for f in ("pmax", "vmax", "tmax")))
+
+    entries = data["motor"]
+    if not isinstance(entries, list) or not entries:
+        raise MotorTableError(f"{source}: needs at least one [[motor]] entry")
+    motors = tuple(_parse_motor(i, entry, models, bridge, source) for i, entry in enumerate(entries))
+    _check_unique(motors, source)
+    return MotorTable(motors, bitrate, timeout_ms, bridge, source)
+
+
+def _parse_motor(i: int, entry: Any, models: dict[str, MappingRanges], bridge: BridgeSettings, source: str) -> JointMotor:
+    name = entry.get("joint") if isinstance(entry, dict) else None
+    where = _Where(source, f"motor[{i}]" + (f" ({name})" if isinstance(name, str) else ""))
+    m = {**_MOTOR_OPTIONAL, **_check_keys(where, entry, set(_MOTOR_REQUIRED) | set(_MOTOR_OPTIONAL), _MOTOR_REQUIRED)}
+
+    if not isinstance(m["joint"], str) or not m["joint"]:
+        raise where.fail("joint", f"must be a non-empty string, got {m['joint']!r}")
+    if m["channel"] is not None and (not isinstance(m["channel"], str) or not m["channel"]):
+        raise where.fail("channel", f"must be a non-empty string (or left out for the robot's channel), got {m['channel']!r}")
+    if m["model"] not in models:
+        raise where.fail("model", f"unknown model {m['model']!r}; known: {', '.join(models)} (or add a [models.NAME] table)")
+    if m["direction"] not in (1, -1) or isinstance(m["direction"], bool):
+        raise where.fail("direction", f"must be 1 or -1, got {m['direction']!r}")
+    ranges = models[m["model"]]
+    motor_id = where.number(m, "motor_id", lo=1, hi=REGISTER_ID - 1, integer=True)
+    master_id = where.number(m, "master_id", lo=1, hi=REGISTER_ID - 1, integer=True)
+    lower = where.number(m, "lower")
+    upper = where.number(m, "upper")
+    if lower >= upper:
+        raise where.fail("upper", f"must be greater than lower ({lower:g}), got {upper:g}")
+    rest = min(max(0.0, lower), upper) if m["rest"] is None else where.number(m, "rest", lo=lower, hi=upper)
+    for field in ("max_tracking_error", "park_tolerance"):
+        m[field] = getattr(bridge, field) if m[field] is None else where.number(m, field, lo=0, lo_open=True)
+    motor = JointMotor(
+        joint=m["joint"],
+        channel=m["channel"],
+        motor_id=motor_id,
+        master_id=master_id,
+        model=m["model"],
+        ranges=ranges,
+        direction=m["direction"],
+        zero_offset=where.number(m, "zero_offset", lo=-ranges.pmax, hi=ranges.pmax),
+        scale=where.number(m, "scale", lo=0, lo_open=True),
+        kp=where.number(m, "kp", lo=0, hi=KP_MAX),
+        kd=where.number(m, "kd", lo=0, hi=KD_MAX),
+        lower=lower,
+        upper=upper,
+        max_velocity=where.number(m, "max_velocity", lo=0, lo_open=True),
+        rest=rest,
+        max_tracking_error=m["max_tracking_error"],
+        park_tolerance=m["park_tolerance"],
+    )
+    # The soft limits and rate limit must be representable in the motor's MIT mapping.
+    for field, q in (("lower", lower), ("upper", upper)):
+        if abs(motor.to_motor(q)) >= ranges.pmax:
+            raise where.fail(field, f"maps to motor position {motor.to_motor(q):g} rad, outside the {m['model']}'s +-{ranges.pmax:g} rad")
+    if motor.max_velocity * motor.scale >= ranges.vmax:
+        raise where.fail("max_velocity", f"maps to {motor.max_velocity * motor.scale:g} rad/s, beyond the {m['model']}'s VMAX {ranges.vmax:g}")
+    return motor
+
+
+def _check_unique(motors: tuple[JointMotor, ...], source: str) -> None:
+    seen_joints: dict[str, int] = {}
+    used: dict[tuple[str | None, int], str] = {}  # (channel, arbitration id) -> what uses it
+    for i, m in enumerate(motors):
+        where = _Where(source, f"motor[{i}] ({m.joint})")
+        if m.joint in seen_joints:
+            raise where.fail("joint", f"{m.joint!r} already used by motor[{seen_joints[m.joint]}]")
+        seen_joints[m.joint] = i
+        ids = {"motor_id": [m.motor_id, POS_VEL_BASE + m.motor_id, VEL_BASE + m.motor_id], "master_id": [m.master_id]}
+        for field, arb_ids in ids.items():
+            for arb in arb_ids:
+                key = (m.channel, arb)
+                if key in used:
+                    raise where.fail(field, f"id 0x{arb:03X} on {m.channel or 'the robot channel'} is already {used[key]}")
+                used[key] = f"the {field.replace('_', ' ')} of {m.joint}"
