@@ -11,14 +11,16 @@ from __future__ import annotations
 import functools
 import sys
 from pathlib import Path
+from typing import Optional
+from pathlib import Path
 
 import typer
 from rich.console import Console
 
 from kinrt_edge.errors import KinRTError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0])
-console = Console(stderr=True)
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="kinrt-edge: export, verify, run and benchmark KinRT policies on the DIYRobot.")
+console = Console(stderr=True, soft_wrap=True)  # one error = one line, never wrapped
 
 
 def clear_errors(fn):
@@ -80,6 +82,112 @@ def cluster(
         kept = result.model.pca_explained_variance_ratio.sum()
         out.print(f"PCA {len(result.model.pca_components)} dims keep {100 * kept:.1f} % of the variance")
     out.print(f"wrote {output}")
+
+
+@app.command()
+@clear_errors
+def collect(
+    task: str = typer.Option("all", help="'all' or comma-separated task names."),
+    episodes: int = typer.Option(100, min=1, help="Successful demonstrations wanted per task."),
+    output: Path = typer.Option(Path("data"), "-o", "--output", help="Dataset folder (resumes a compatible one)."),
+    image_size: int = typer.Option(64, min=8, help="Camera images are rendered at this size (the model's)."),
+    seed: int = typer.Option(0, help="First episode seed; episodes use seed, seed+1, ..."),
+    control_hz: float = typer.Option(20.0, min=1.0, help="Control rate the frames are recorded at."),
+    keep_failed: bool = typer.Option(False, help="Also store failed episodes (flagged; the loader hides them)."),
+) -> None:
+    """Record scripted-expert demonstrations in the MuJoCo sim: cameras, joint state, commanded targets."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from kinrt_edge import collect as collection
+
+    tasks = collection.resolve_tasks(task)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=console) as progress:
+        bars = {name: progress.add_task(name, total=episodes) for name in tasks}
+
+        def show(name, episode, tally):
+            progress.update(bars[name], completed=min(tally.kept, episodes),
+                            description=f"{name} (expert {tally.successes}/{tally.attempts} ok)")
+
+        tallies = collection.collect(output, tasks, episodes, image_size=image_size, seed=seed,
+                                     control_hz=control_hz, keep_failed=keep_failed, on_episode=show)
+    for name, tally in tallies.items():
+        if tally.kept < episodes:
+            console.print(f"[yellow]warning:[/] {name}: only {tally.kept} of {episodes} episodes succeeded "
+                          f"after {tally.attempts} attempts")
+    Console().print(f"wrote {output}: " + ", ".join(f"{n} {t.kept}" for n, t in tallies.items()))
+
+
+@app.command("init-checkpoint")
+@clear_errors
+def init_checkpoint(
+    preset: str = typer.Option("tiny", help="Model size: tiny (tests), demo (embedded demo), paper (the paper's widths)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Where to write ckpt.pt."),
+    seed: int = typer.Option(0, help="Seed of the random weights."),
+    layers: Optional[int] = typer.Option(None, help="Reduce the ViT and MoT depth (paper widths on a small machine)."),
+    state_mode: Optional[str] = typer.Option(None, help="tokens (pi0.5: discretized in the prompt) or linear (one projected token)."),
+    router_type: Optional[str] = typer.Option(None, help="linear (paper) or mlp (public KinRT code)."),
+    top_k: Optional[int] = typer.Option(None, help="Experts per observation (export needs 1)."),
+):
+    """Write a random, valid KinRT checkpoint (for tests and benchmarks)."""
+    from export.checkpoint import random_checkpoint, save_checkpoint
+
+    overrides = {k: v for k, v in dict(state_mode=state_mode, router_type=router_type, top_k=top_k).items() if v is not None}
+    ckpt = random_checkpoint(preset, seed, layers=layers, **overrides)
+    save_checkpoint(ckpt, output)
+    params = sum(p.numel() for p in ckpt.model.parameters())
+    console.print(f"wrote {output}: preset {preset}, {params / 1e6:.1f} M parameters, seed {seed}")
+
+
+@app.command("export")
+@clear_errors
+def export_cmd(
+    checkpoint: Path = typer.Argument(..., help="ckpt.pt from `init-checkpoint` or `train`."),
+    output: Path = typer.Option(..., "-o", "--output", help="Bundle folder to write."),
+    steps: int = typer.Option(10, help="Fixed number of Euler denoising steps unrolled into each expert graph."),
+    force: bool = typer.Option(False, help="Replace an existing bundle (only once the new one is complete)."),
+    parity_samples: int = typer.Option(4, help="Seeded observations for the torch-vs-ONNX Runtime parity check."),
+):
+    """Fold the router and each top-1 expert into ONNX graphs, check parity against torch, write a bundle."""
+    from export.exporter import export_bundle
+
+    with console.status("exporting") as status:
+        manifest = export_bundle(checkpoint, output, steps=steps, force=force, parity_count=parity_samples,
+                                 progress=lambda msg: status.update(msg))
+    parity = manifest["parity"]
+    console.print(
+        f"wrote {output}: prefix + {len(manifest['graphs']['experts'])} expert graphs, T={steps}; parity max abs err "
+        f"{max(parity['end_to_end_max_abs_err'], *parity['expert_max_abs_err']):.2e}, router agreement {parity['router_agreement']:.0%}"
+    )
+
+
+@app.command("check")
+@clear_errors
+def check(
+    bundle: Path = typer.Argument(..., help="Bundle folder."),
+    threads: Optional[int] = typer.Option(None, help="ONNX Runtime intra-op threads (default: all cores)."),
+    provider: list[str] = typer.Option([], help="ONNX Runtime execution provider(s), e.g. CUDAExecutionProvider."),
+):
+    """Verify a bundle (version, sha256 of every file, graph IO) and run one chunk on a synthetic observation."""
+    import numpy as np
+    from rich.table import Table
+
+    from kinrt_edge.runtime import Policy
+
+    policy = Policy.load(bundle, threads=threads, providers=provider or None)
+    m = policy.manifest
+    rng = np.random.default_rng(0)
+    images = {name: rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) for name in m.camera_names}
+    state = policy.state_stats.mean.astype(np.float32)
+    out = policy.infer(images, "pick box", state, seed=0)
+    table = Table(title=f"{bundle}: verified, {m.num_experts} experts, H={m.horizon}, D={m.action_dim}, T={m.steps}")
+    table.add_column("stage")
+    table.add_column("ms", justify="right")
+    for stage, ms in out.timings_ms.items():
+        table.add_row(stage, f"{ms:.2f}")
+    Console().print(table)
+    probs = " ".join(f"{p:.3f}" for p in out.router_probs)
+    Console().print(f"expert {out.expert} (router probs {probs}); actions {out.actions.shape}, finite: {bool(np.isfinite(out.actions).all())}")
 
 
 def main() -> None:  # python -m kinrt_edge.cli

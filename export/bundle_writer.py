@@ -1,0 +1,122 @@
+"""Write ONNX graphs into a bundle folder with their weights as external data.
+
+Every initializer above a small size goes to a `.data` file at a 4 KiB-aligned offset
+(ORT can memory-map aligned external data, and a >2 GB model never has to fit in one
+protobuf). Tensors that are byte-identical in every expert graph go to one
+`experts_shared.data`; each expert's own weights go to `expert_<k>.data`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import onnx_ir as ir
+
+from kinrt_edge.bundle import MANIFEST_NAME, sha256_file
+
+ALIGN = 4096
+INLINE_BYTES = 1024  # smaller tensors stay inside the .onnx file
+
+
+class DataFile:
+    """An append-only external-data file: tensor bytes at aligned offsets."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.file = open(path, "wb")
+        self.offset = 0
+
+    def append(self, data: bytes) -> int:
+        pad = (-self.offset) % ALIGN
+        self.file.write(b"\0" * pad)
+        self.offset += pad
+        start = self.offset
+        self.file.write(data)
+        self.offset += len(data)
+        return start
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def _externalize(model: ir.Model, placement: dict[str, tuple[str, int, int]], root: Path) -> None:
+    """Point each placed initializer at (file, offset, length) instead of inline bytes."""
+    for name, value in model.graph.initializers.items():
+        if name in placement:
+            location, offset, length = placement[name]
+            tensor = value.const_value
+            value.const_value = ir.ExternalTensor(location, offset, length, tensor.dtype, shape=tensor.shape, name=name, base_dir=root)
+
+
+def _big_initializers(model: ir.Model) -> dict[str, bytes]:
+    out = {}
+    for name, value in model.graph.initializers.items():
+        data = value.const_value.tobytes()
+        if len(data) >= INLINE_BYTES:
+            out[name] = data
+    return out
+
+
+def write_graph(model: ir.Model, root: Path, name: str) -> None:
+    """One graph with its own data file: `<name>.onnx` + `<name>.data`."""
+    data = DataFile(root / f"{name}.data")
+    placement = {n: (data.path.name, data.append(b), len(b)) for n, b in _big_initializers(model).items()}
+    data.close()
+    _externalize(model, placement, root)
+    ir.save(model, root / f"{name}.onnx")
+
+
+def write_expert_graphs(models: list[ir.Model], root: Path) -> dict:
+    """Expert graphs sharing one data file for their common weights. Returns sharing figures for the manifest."""
+    tensors = [_big_initializers(m) for m in models]
+    digests = [{n: hashlib.sha256(b).digest() for n, b in t.items()} for t in tensors]
+    shared_names = [n for n in tensors[0] if all(d.get(n) == digests[0][n] for d in digests)]
+    shared = DataFile(root / "experts_shared.data")
+    shared_place = {n: (shared.path.name, shared.append(tensors[0][n]), len(tensors[0][n])) for n in shared_names}
+    shared.close()
+    own_bytes = 0
+    for k, (model, tensor_bytes) in enumerate(zip(models, tensors)):
+        own = DataFile(root / f"expert_{k}.data")
+        placement = dict(shared_place)
+        for n, b in tensor_bytes.items():
+            if n not in shared_place:
+                placement[n] = (own.path.name, own.append(b), len(b))
+                own_bytes += len(b)
+        own.close()
+        _externalize(model, placement, root)
+        ir.save(model, root / f"expert_{k}.onnx")
+    shared_bytes = sum(len(tensors[0][n]) for n in shared_names)
+    return {"shared_bytes": shared_bytes, "per_expert_bytes": own_bytes // max(len(models), 1), "shared_tensors": len(shared_names)}
+
+
+def io_spec(model: ir.Model) -> dict:
+    """Names, shapes and dtypes of a graph's inputs and outputs, as the manifest records them."""
+
+    def spec(v: ir.Value) -> dict:
+        return {"name": v.name, "shape": [int(d) for d in v.shape], "dtype": v.dtype.name.lower()}
+
+    return {"inputs": [spec(v) for v in model.graph.inputs], "outputs": [spec(v) for v in model.graph.outputs]}
+
+
+def write_manifest(root: Path, manifest: dict) -> None:
+    """Hash every file in the folder into the manifest, then write it (atomically)."""
+    manifest["files"] = {
+        p.name: {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+        for p in sorted(root.iterdir())
+        if p.is_file() and p.name != MANIFEST_NAME
+    }
+    tmp = root / f".{MANIFEST_NAME}.tmp"
+    tmp.write_text(json.dumps(manifest, indent=2, default=_json_default))
+    os.replace(tmp, root / MANIFEST_NAME)
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serializable: {type(x)}")

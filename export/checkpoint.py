@@ -1,0 +1,128 @@
+"""`ckpt.pt`: the training side's checkpoint, readable with ``torch.load(weights_only=True)``.
+
+Only tensors, strings, numbers, lists and dicts: no pickled objects. Keys:
+    format_version   int, CHECKPOINT_VERSION
+    kind             "kinrt-checkpoint"
+    config           KinRTConfig as a dict
+    state_dict       parameter name -> tensor
+    norm_stats       {"state": {mean,std,q01,q99}, "actions": {...}} (lists of D floats)
+    tokenizer        kinrt_edge.tokenizer.SPEC
+    camera_names     list[str]
+    joint_names      list[str]
+    action_mode      "delta" | "absolute"; delta_mask: list[bool] (True = relative to the current state)
+    extra            free-form training metadata (step, seed, losses)
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from export.config import KinRTConfig, preset
+from export.model import KinRTPolicy, init_weights
+from kinrt_edge import joints, tokenizer
+from kinrt_edge.errors import CheckpointError
+from kinrt_edge.normalize import NormStats
+
+CHECKPOINT_VERSION = 1
+KIND = "kinrt-checkpoint"
+
+
+@dataclass
+class Checkpoint:
+    model: KinRTPolicy
+    state_stats: NormStats
+    action_stats: NormStats
+    joint_names: tuple[str, ...] = joints.JOINT_NAMES
+    delta_mask: tuple[bool, ...] = joints.DELTA_MASK
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def config(self) -> KinRTConfig:
+        return self.model.cfg
+
+
+def save_checkpoint(ckpt: Checkpoint, path: str | Path) -> None:
+    """Write atomically: a crash mid-write never leaves a truncated ckpt.pt behind."""
+    cfg = ckpt.config
+    payload = {
+        "format_version": CHECKPOINT_VERSION,
+        "kind": KIND,
+        "config": cfg.to_dict(),
+        "state_dict": {k: v.detach().cpu().contiguous() for k, v in ckpt.model.state_dict().items()},
+        "norm_stats": {"state": ckpt.state_stats.to_dict(), "actions": ckpt.action_stats.to_dict()},
+        "tokenizer": dict(tokenizer.SPEC),
+        "camera_names": list(cfg.camera_names),
+        "joint_names": list(ckpt.joint_names),
+        "action_mode": cfg.action_mode,
+        "delta_mask": [bool(b) for b in ckpt.delta_mask],
+        "extra": ckpt.extra,
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated file, foreign pickle, not a torch file at all
+        first_line = (str(err).splitlines() or [""])[0]
+        raise CheckpointError(f"cannot read checkpoint {path}: {err.__class__.__name__}: {first_line}") from None
+    if not isinstance(payload, dict) or payload.get("kind") != KIND:
+        raise CheckpointError(f"{path} is not a KinRT checkpoint (no kind={KIND!r}); make one with `kinrt-edge init-checkpoint` or `kinrt-edge train`")
+    if payload.get("format_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint format {payload.get('format_version')}, this kinrt-edge reads {CHECKPOINT_VERSION}")
+    if payload.get("tokenizer", {}).get("type") != tokenizer.SPEC["type"]:
+        raise CheckpointError(f"{path} uses tokenizer {payload.get('tokenizer')}, this kinrt-edge has {tokenizer.SPEC}")
+    cfg = KinRTConfig.from_dict(payload["config"])
+    model = KinRTPolicy(cfg)
+    missing, unexpected = model.load_state_dict(payload["state_dict"], strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: state dict does not match its config (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    model.eval()
+    stats = payload["norm_stats"]
+    return Checkpoint(
+        model=model,
+        state_stats=NormStats.from_dict(stats["state"]),
+        action_stats=NormStats.from_dict(stats["actions"]),
+        joint_names=tuple(payload["joint_names"]),
+        delta_mask=tuple(payload["delta_mask"]),
+        extra=payload.get("extra", {}),
+    )
+
+
+def random_checkpoint(preset_name: str, seed: int, layers: int | None = None, **overrides) -> Checkpoint:
+    """A valid, randomly initialized checkpoint with plausible DIYRobot normalization stats."""
+    cfg = preset(preset_name, layers=layers, **overrides)
+    model = KinRTPolicy(cfg)
+    init_weights(model, seed)
+    model.eval()
+    D = cfg.action_dim
+    arm = np.ones(D, dtype=bool)
+    arm[list(joints.GRIPPER_INDICES)] = False
+    # Joint positions of +-1.5 rad for arms, 0..0.04 m for the grippers; deltas of +-0.3 rad per chunk step.
+    state = NormStats(mean=np.where(arm, 0.0, 0.02), std=np.where(arm, 0.6, 0.012), q01=np.where(arm, -1.5, 0.0), q99=np.where(arm, 1.5, 0.04))
+    if cfg.action_mode == "delta":
+        actions = NormStats(mean=np.where(arm, 0.0, 0.02), std=np.where(arm, 0.1, 0.012), q01=np.where(arm, -0.3, 0.0), q99=np.where(arm, 0.3, 0.04))
+    else:
+        actions = state
+    as32 = lambda s: NormStats(*(np.asarray(v, dtype=np.float32) for v in (s.mean, s.std, s.q01, s.q99)))
+    delta_mask = joints.DELTA_MASK if cfg.action_mode == "delta" else (False,) * D
+    return Checkpoint(model=model, state_stats=as32(state), action_stats=as32(actions), delta_mask=delta_mask,
+                      extra={"seed": seed, "random_init": True})

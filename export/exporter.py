@@ -1,0 +1,150 @@
+"""`kinrt-edge export ckpt.pt -o bundle/`: checkpoint -> prefix graph + one graph per expert, parity-checked.
+
+The bundle is built in a temporary folder beside the target and moved into place only
+after parity passed and the manifest is written, so a failed export never leaves a
+half-written bundle and never destroys the previous one.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import onnx_ir as ir
+import onnxscript.optimizer
+import torch
+
+from export.checkpoint import Checkpoint, load_checkpoint
+from export.graphs import ExpertGraph, FoldedFFN, PrefixGraph
+from export.parity import check_parity, parity_samples
+from export import bundle_writer
+from kinrt_edge import tokenizer
+from kinrt_edge.bundle import BUNDLE_VERSION, KIND, MANIFEST_NAME
+from kinrt_edge.errors import ExportError
+
+PREFIX_OUTPUTS = ["prefix_k", "prefix_v", "prefix_mask", "router_probs", "expert"]
+EXPERT_INPUTS = ["noise", "prefix_k", "prefix_v", "prefix_mask"]
+FP32_TOLERANCE = 1e-4
+# Fold only small constants: big weights must stay separate initializers (shared halves, dedup).
+FOLD_LIMIT = 1024
+
+
+def _to_ir(module: torch.nn.Module, args: tuple, input_names: list[str], output_names: list[str]) -> ir.Model:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        logging.getLogger("torch.onnx").setLevel(logging.ERROR)
+        program = torch.onnx.export(module, args, None, dynamo=True, optimize=False, verbose=False,
+                                    input_names=input_names, output_names=output_names)
+    model = onnxscript.optimizer.optimize(program.model, input_size_limit=FOLD_LIMIT, output_size_limit=FOLD_LIMIT)
+    for node in model.graph.all_nodes():  # stack traces per node would make the graphs several times larger
+        node.metadata_props.clear()
+    return model
+
+
+def _swap_expert_weights(model: ir.Model, graph: ExpertGraph, expert: int) -> ir.Model:
+    """Clone expert 0's graph and put expert k's folded-FFN weights in: the graphs are identical otherwise."""
+    clone = model.clone()
+    inits = clone.graph.initializers
+    for i, layer in enumerate(graph.policy.expert_layers):
+        folded = FoldedFFN(layer.ffn, expert)
+        for pname in FoldedFFN.EXPERT_PARAMS:
+            name = f"ffns.{i}.{pname}"
+            if name not in inits:
+                raise ExportError(f"internal: initializer {name} not found in the exported expert graph; cannot build expert {expert}")
+            inits[name].const_value = ir.tensor(getattr(folded, pname).detach().numpy(), name=name)
+    return clone
+
+
+def export_bundle(
+    checkpoint: str | Path | Checkpoint,
+    out_dir: str | Path,
+    steps: int = 10,
+    force: bool = False,
+    parity_count: int = 4,
+    seed: int = 0,
+    tolerance: float = FP32_TOLERANCE,
+    progress: Callable[[str], None] = lambda msg: None,
+) -> dict:
+    ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+    cfg, model = ckpt.config, ckpt.model.eval()
+    out_dir = Path(out_dir)
+    if cfg.num_experts > 0 and cfg.top_k != 1:
+        raise ExportError(
+            f"top_k={cfg.top_k}: per-expert graphs fold shared + ONE expert, which is exact only for top-1 routing. "
+            "Export a top-1 checkpoint (top_k=1) or serve this one with torch."
+        )
+    if steps < 1:
+        raise ExportError(f"--steps must be >= 1, got {steps}")
+    if out_dir.exists() and not force:
+        raise ExportError(f"{out_dir} already exists; pass --force to replace it (the old bundle is kept until the new one is complete)")
+
+    samples = parity_samples(ckpt, parity_count, seed)
+    prefix_inputs = list(samples[0].graph_inputs)
+    example = tuple(torch.from_numpy(samples[0].graph_inputs[n]) for n in prefix_inputs)
+    prefix_graph = PrefixGraph(model).eval()
+    progress("exporting the prefix graph")
+    prefix_ir = _to_ir(prefix_graph, example, prefix_inputs, PREFIX_OUTPUTS)
+    with torch.no_grad():
+        k, v, mask, _, _ = prefix_graph(*example)
+    expert_graph = ExpertGraph(model, 0, steps).eval()
+    progress(f"exporting the expert graph ({steps} Euler steps unrolled)")
+    noise = torch.from_numpy(samples[0].noise)
+    expert_ir = _to_ir(expert_graph, (noise, k, v, mask), EXPERT_INPUTS, ["actions"])
+    expert_irs = [expert_ir] + [_swap_expert_weights(expert_ir, expert_graph, e) for e in range(1, max(cfg.num_experts, 1))]
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
+    tmp.chmod(0o755)
+    try:
+        graphs = {"prefix": {"file": "prefix.onnx", **bundle_writer.io_spec(prefix_ir)},
+                  "experts": [{"file": f"expert_{e}.onnx", **bundle_writer.io_spec(m)} for e, m in enumerate(expert_irs)]}
+        bundle_writer.write_graph(prefix_ir, tmp, "prefix")
+        sharing = bundle_writer.write_expert_graphs(expert_irs, tmp)
+        progress(f"checking parity against torch on {len(samples)} seeded observations")
+        report = check_parity(ckpt, tmp / "prefix.onnx", [tmp / g["file"] for g in graphs["experts"]], steps, samples)
+        if report.worst() > tolerance or report.router_agreement < 1.0:
+            raise ExportError(
+                f"parity failed: max abs error {report.worst():.3g} (tolerance {tolerance:g}), router agreement "
+                f"{report.router_agreement:.0%} (must be 100%); details {report.to_dict()}"
+            )
+        manifest = {
+            "format_version": BUNDLE_VERSION,
+            "kind": KIND,
+            "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "config": cfg.to_dict(),
+            "steps": steps,
+            "joint_names": list(ckpt.joint_names),
+            "camera_names": list(cfg.camera_names),
+            "action_mode": cfg.action_mode,
+            "delta_mask": list(ckpt.delta_mask),
+            "norm_stats": {"state": ckpt.state_stats.to_dict(), "actions": ckpt.action_stats.to_dict()},
+            "tokenizer": dict(tokenizer.SPEC),
+            "graphs": graphs,
+            "weight_sharing": sharing,
+            "quantization": None,
+            "parity": {**report.to_dict(), "tolerance": tolerance, "seed": seed},
+            "checkpoint_extra": ckpt.extra,
+        }
+        bundle_writer.write_manifest(tmp, manifest)
+        _replace_dir(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return manifest
+
+
+def _replace_dir(new: Path, target: Path) -> None:
+    """Move a finished bundle into place; an existing one is removed only after the new one is there."""
+    if target.exists():
+        old = target.with_name(f".{target.name}.old-{np.random.randint(1 << 30)}")
+        target.rename(old)
+        new.rename(target)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        new.rename(target)

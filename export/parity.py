@@ -1,0 +1,111 @@
+"""Parity of an exported bundle against the torch policy it came from.
+
+Inputs are seeded and realistic (images over the whole [-1, 1] range, real tokenized
+prompts with discretized states, one observation with a camera missing, Gaussian
+noise): never all-zeros, which lets a wrong graph look right. The torch side is the
+training code path (`KinRTPolicy.sample_actions`, unfolded MoE, Euler loop), so the
+check covers the FFN folding, the unrolled denoising and the constant folding at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from export.checkpoint import Checkpoint
+from kinrt_edge import tokenizer
+
+TASK_WORDS = ("handover pen", "pick box", "rotate screwdriver", "pull bottle", "press button")
+
+
+@dataclass
+class ParitySample:
+    graph_inputs: dict[str, np.ndarray]  # prefix graph inputs, unbatched
+    noise: np.ndarray  # (H, D)
+
+    def torch_obs(self) -> dict:
+        g = {k: torch.from_numpy(v)[None] for k, v in self.graph_inputs.items()}
+        return dict(images=g["images"], image_masks=g["image_masks"], tokens=g["tokens"], token_mask=g["token_mask"], state=g.get("state"))
+
+
+def parity_samples(ckpt: Checkpoint, n: int, seed: int) -> list[ParitySample]:
+    cfg = ckpt.config
+    rng = np.random.default_rng(seed)
+    C, S = len(cfg.camera_names), cfg.image_size
+    samples = []
+    for i in range(n):
+        state = rng.uniform(-1, 1, cfg.action_dim).astype(np.float32)  # normalized state
+        in_prompt = state if cfg.state_mode == "tokens" else None
+        tokens, token_mask = tokenizer.tokenize(TASK_WORDS[i % len(TASK_WORDS)], cfg.max_tokens, in_prompt)
+        image_masks = np.ones(C, dtype=bool)
+        if i == 1 and C > 1:
+            image_masks[-1] = False  # a missing camera must be masked out, not averaged in
+        inputs = {
+            "images": rng.uniform(-1, 1, (C, 3, S, S)).astype(np.float32),
+            "image_masks": image_masks,
+            "tokens": tokens,
+            "token_mask": token_mask,
+        }
+        if cfg.state_mode == "linear":
+            inputs["state"] = state
+        samples.append(ParitySample(inputs, rng.standard_normal((cfg.horizon, cfg.action_dim)).astype(np.float32)))
+    return samples
+
+
+@dataclass
+class ParityReport:
+    prefix_max_abs_err: float = 0.0  # K/V and router probabilities (K/V can be large: see the relative figure)
+    prefix_max_rel_err: float = 0.0  # max abs error / max |reference| per output
+    expert_max_abs_err: list[float] = field(default_factory=list)
+    end_to_end_max_abs_err: float = 0.0
+    router_agreement: float = 1.0
+    samples: int = 0
+
+    def worst(self) -> float:
+        """The figure held to the tolerance: normalized actions (absolute) and the prefix (relative)."""
+        return max([self.prefix_max_rel_err, self.end_to_end_max_abs_err, *self.expert_max_abs_err])
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("prefix_max_abs_err", "prefix_max_rel_err", "expert_max_abs_err", "end_to_end_max_abs_err", "router_agreement", "samples")}
+
+
+def _session(path: Path) -> ort.InferenceSession:
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def check_parity(ckpt: Checkpoint, prefix_path: Path, expert_paths: list[Path], steps: int, samples: list[ParitySample]) -> ParityReport:
+    model = ckpt.model
+    num_routed = model.cfg.num_experts
+    prefix = _session(prefix_path)
+    experts = [_session(p) for p in expert_paths]
+    report = ParityReport(expert_max_abs_err=[0.0] * len(experts), samples=len(samples))
+    agree = 0
+    err = lambda a, b: float(np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)).max())
+    for s in samples:
+        obs = s.torch_obs()
+        with torch.no_grad():
+            k, v, mask, routing = model.prefix(**obs)
+        ort_k, ort_v, ort_mask, ort_probs, ort_expert = prefix.run(None, s.graph_inputs)
+        torch_probs = routing[1][0].numpy() if routing else np.ones(1, np.float32)
+        torch_expert = int(torch_probs.argmax())
+        pairs = [(ort_k, k[:, 0].numpy()), (ort_v, v[:, 0].numpy()), (ort_probs, torch_probs)]
+        report.prefix_max_abs_err = max(report.prefix_max_abs_err, *(err(a, b) for a, b in pairs))
+        report.prefix_max_rel_err = max(report.prefix_max_rel_err, *(err(a, b) / max(float(np.abs(b).max()), 1e-6) for a, b in pairs))
+        agree += int(int(ort_expert) == torch_expert) * int(bool((ort_mask == mask[0].numpy()).all()))
+        feed = {"noise": s.noise, "prefix_k": k[:, 0].numpy(), "prefix_v": v[:, 0].numpy(), "prefix_mask": mask[0].numpy()}
+        noise = torch.from_numpy(s.noise)[None]
+        for e, session in enumerate(experts):  # every expert forced, from the same torch K/V
+            ref, _ = model.sample_actions(obs, noise, steps, force_expert=e if num_routed else None)
+            report.expert_max_abs_err[e] = max(report.expert_max_abs_err[e], err(session.run(None, feed)[0], ref[0]))
+        # End to end: ORT prefix -> the expert ORT chose -> actions, against torch with its own routing.
+        ref, _ = model.sample_actions(obs, noise, steps)
+        e2e_feed = {"noise": s.noise, "prefix_k": ort_k, "prefix_v": ort_v, "prefix_mask": ort_mask}
+        report.end_to_end_max_abs_err = max(report.end_to_end_max_abs_err, err(experts[int(ort_expert)].run(None, e2e_feed)[0], ref[0]))
+    report.router_agreement = agree / max(len(samples), 1)
+    return report
