@@ -157,6 +157,11 @@ class DemoWriter:
             self._write_index()
 
     @property
+    def episodes(self) -> tuple[EpisodeInfo, ...]:
+        """Every episode in the index so far, failures included."""
+        return tuple(self._episodes)
+
+    @property
     def num_episodes(self) -> int:
         return len(self._episodes)
 
