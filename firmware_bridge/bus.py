@@ -1,0 +1,610 @@
+"""The bus driver: one object owning safe enable, request/response cycles, limits, watchdog and shutdown.
+
+::
+
+    with MotorBus(table, "can0", interface="socketcan", period_s=0.01) as robot:  # registers checked, TIMEOUT set
+        robot.enable()                          # clear error, enable at kp = 0, hold the measured pose, ramp gains
+        while running:
+            result = robot.command(targets)     # limit, one MIT frame per motor, one reply each, watchdog
+    # leaving the block holds, parks at a safe speed, then disables; after a trip it damps, then disables
+
+Every MIT frame is built by ``_mit_frame``, which refuses any value outside the
+table's soft limits, rate limit or gains: no frame outside limits leaves the
+bridge, whatever the caller passes. Cycles are paced to at most one per
+``period_s``, so the per-cycle rate limit is also a bound in wall time.
+The motors' own TIMEOUT (set at open) disables them if the host stops sending.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import Enum
+
+import can
+import numpy as np
+
+from firmware_bridge.errors import BridgeError, MotorSetupError, MotorSilentError, ProtocolError, SafeStateError
+from firmware_bridge.motor_table import MotorTable
+from firmware_bridge.protocol import (
+    TIMEOUT_UNIT_S,
+    ControlMode,
+    Frame,
+    MitCommand,
+    MotorState,
+    Register,
+    RegisterOp,
+    SystemCommand,
+    decode_feedback,
+    decode_register,
+    encode_mit,
+    encode_register,
+    encode_system,
+)
+from firmware_bridge.watchdog import Trip, TripKind, Watchdog
+
+log = logging.getLogger("firmware_bridge")
+
+SETUP_TRIES = 3  # rounds of retries for a motor that does not answer at start-up or shutdown
+
+
+class Phase(Enum):
+    CLOSED = "closed"
+    OPEN = "open"  # buses up, registers checked, motors disabled
+    ENABLED = "enabled"
+    DRY_RUN = "dry-run"  # commands computed and logged, motors never enabled
+    OFF = "off"  # shut down (parked or damped, then disabled); a MotorBus is used once
+
+
+@dataclass(frozen=True)
+class JointState:
+    positions: np.ndarray  # (n,) joint units, table order
+    velocities: np.ndarray  # (n,) joint units/s
+    torques: np.ndarray  # (n,) Nm, motor side
+    temperatures: np.ndarray  # (n,) rotor deg C
+    ages_s: np.ndarray  # (n,) since each motor's last reply
+    states: tuple[MotorState, ...]
+    cycle: int
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    sent: np.ndarray  # (n,) setpoints that went out, joint units
+    state: JointState
+    limited: tuple[tuple[str, str], ...]  # (joint, what the bridge changed), one entry per altered target
+
+
+@dataclass(frozen=True)
+class ShutdownReport:
+    reason: str
+    parked: bool
+    damped: bool
+    disabled: tuple[str, ...]  # joints whose disable was answered
+    unanswered: tuple[str, ...]  # joints that answered no safe-state frame
+
+    @property
+    def done(self) -> bool:
+        """True only when every frame that carried the stop was sent and answered."""
+        return not self.unanswered
+
+
+class _Tripped(Exception):
+    """Carries a Trip out of the exchange to the cycle that handles it."""
+
+    def __init__(self, trip: Trip):
+        self.trip = trip
+
+
+class MotorBus:
+    def __init__(
+        self,
+        table: MotorTable,
+        channel: str,
+        *,
+        interface: str = "socketcan",
+        bitrate: int | None = None,
+        period_s: float = 0.01,
+        reply_timeout_s: float | None = None,
+        send_timeout_s: float | None = None,
+        dry_run: bool = False,
+    ):
+        self.table, self.channel, self.interface = table, channel, interface
+        self.bitrate = bitrate or table.bitrate
+        self.period_s = period_s
+        self.reply_timeout_s = period_s if reply_timeout_s is None else reply_timeout_s
+        self.send_timeout_s = period_s / 2 if send_timeout_s is None else send_timeout_s
+        self.dry_run = dry_run
+        self.motors = table.motors
+        self.settings = table.bridge
+        self.joints = table.joints
+        self.labels = tuple(m.label(channel) for m in self.motors)
+        self._channel_of = [m.channel or channel for m in self.motors]
+        self._by_reply = {(ch, m.master_id): i for i, (ch, m) in enumerate(zip(self._channel_of, self.motors))}
+        m = self.motors
+        self._lower = np.array([x.lower for x in m])
+        self._upper = np.array([x.upper for x in m])
+        self._rest = np.array([x.rest for x in m])
+        self._max_step = np.array([x.max_velocity for x in m]) * period_s
+        self._kp = np.array([x.kp for x in m])
+        self._kd = np.array([x.kd for x in m])
+        self._scale = np.array([x.scale for x in m])
+        n = len(m)
+        self.phase = Phase.CLOSED
+        self.trip: Trip | None = None
+        self.report: ShutdownReport | None = None
+        self.cycle = 0
+        self.setpoints = self._rest.copy()  # replaced by the measured pose at enable
+        self.positions = np.full(n, np.nan)
+        self.velocities = np.zeros(n)
+        self.torques = np.zeros(n)
+        self.temperatures = np.zeros(n)
+        self.states = [MotorState.DISABLED] * n
+        self.frames_sent = 0
+        self.error_frames = 0
+        self.dry_run_frames: dict[str, Frame] = {}  # the frames a dry run would have sent last cycle
+        self.watchdog = Watchdog(self.motors, self.settings, self.labels, time.monotonic())
+        self._buses: dict[str, can.BusABC] = {}
+        self._registers: dict[int, object] = {}
+        self._tick = -math.inf
+
+    # --- lifecycle ----------------------------------------------------------------------------------------
+
+    def open(self) -> MotorBus:
+        """Open the CAN channels, check each motor's mapping registers, set its TIMEOUT and MIT mode."""
+        if self.phase is not Phase.CLOSED:
+            raise BridgeError(f"this MotorBus is {self.phase.value}; make a new one to open again")
+        for ch in dict.fromkeys(self._channel_of):
+            try:
+                self._buses[ch] = can.Bus(interface=self.interface, channel=ch, bitrate=self.bitrate)
+            except (can.CanError, OSError, ValueError) as err:
+                self._close_buses()
+                raise MotorSetupError(
+                    f"cannot open CAN channel {ch!r} with interface {self.interface!r}: {err}. "
+                    f"For socketcan bring it up first (sudo ip link set {ch} up type can bitrate {self.bitrate}); "
+                    "for a USB adapter name its python-can interface (slcan, pcan, ...)"
+                ) from None
+        self.phase = Phase.OPEN
+        try:
+            self._configure()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self, reason: str = "shutdown") -> ShutdownReport | None:
+        """Shut down if enabled (park, or damp, then disable) and close the CAN channels."""
+        try:
+            if self.phase in (Phase.ENABLED, Phase.DRY_RUN, Phase.OPEN):
+                self.shutdown(reason)
+        finally:
+            self._close_buses()
+        return self.report
+
+    def __enter__(self) -> MotorBus:
+        return self.open()
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            reason = "shutdown"
+        elif issubclass(exc_type, KeyboardInterrupt):
+            reason = "interrupted (Ctrl-C)"
+        else:
+            reason = f"{exc_type.__name__}: {exc}"
+        self.close(reason)
+
+    @property
+    def can_buses(self) -> dict[str, can.BusABC]:
+        """The open python-can buses by channel (for diagnostics; the bridge owns them)."""
+        return dict(self._buses)
+
+    def _close_buses(self) -> None:
+        for bus in self._buses.values():
+            bus.shutdown()
+        self._buses.clear()
+
+    # --- start-up -----------------------------------------------------------------------------------------
+
+    def _configure(self) -> None:
+        for rid in (Register.PMAX, Register.VMAX, Register.TMAX):
+            replies = self._register_round(RegisterOp.READ, rid)
+            for i, reply in replies.items():
+                m = self.motors[i]
+                expected = {Register.PMAX: m.ranges.pmax, Register.VMAX: m.ranges.vmax, Register.TMAX: m.ranges.tmax}[rid]
+                if not math.isclose(reply.value, expected, rel_tol=1e-4):
+                    raise MotorSetupError(
+                        f"{self.labels[i]}: its {rid.name} register reads {reply.value:g} but the table's {m.model} "
+                        f"maps +-{expected:g}; set the motor's register with the vendor tool or fix `model` in {self.table.source}"
+                    )
+        units = max(1, round(self.table.motor_timeout_ms * 1e-3 / TIMEOUT_UNIT_S))
+        for i, reply in self._register_round(RegisterOp.WRITE, Register.TIMEOUT, units).items():
+            if reply.value != units:
+                raise MotorSetupError(f"{self.labels[i]}: TIMEOUT write of {units} was answered with {reply.value}")
+        modes = self._register_round(RegisterOp.READ, Register.CTRL_MODE)
+        other = {i for i, reply in modes.items() if reply.value != ControlMode.MIT}
+        if other:
+            self._register_round(RegisterOp.WRITE, Register.CTRL_MODE, int(ControlMode.MIT), only=other)
+
+    def enable(self) -> JointState:
+        """Clear errors, enable at kp = 0, read the measured pose, hold it, ramp the gains up.
+
+        Refuses (MotorSilentError) when a motor does not answer, and (MotorSetupError)
+        when a motor is latched in a fault or sits outside its soft limits.
+        A dry-run bus only reads the pose (register refresh): it clears and enables nothing.
+        """
+        if self.phase is not Phase.OPEN:
+            raise BridgeError(f"enable() needs an open bus, this one is {self.phase.value}")
+        try:
+            if self.dry_run:  # read the state, change nothing
+                self._feedback_round(lambda m: encode_register(m.motor_id, RegisterOp.REFRESH), "state refresh")
+            else:
+                self._system_round(SystemCommand.CLEAR_ERROR)
+            faulted = [f"{self.labels[i]} ({s.name})" for i, s in enumerate(self.states) if s.is_fault]
+            if faulted:
+                raise MotorSetupError(f"motors in a fault: {', '.join(faulted)}; let them cool, check supply and load, then retry")
+            self._check_inside_limits()
+            if self.dry_run:
+                self.setpoints = self.positions.copy()
+                self.phase = Phase.DRY_RUN
+                return self.state()
+            self.phase = Phase.ENABLED  # from here on, any exit disables the motors
+            self._system_round(SystemCommand.ENABLE)
+            refused = [self.labels[i] for i, s in enumerate(self.states) if s is not MotorState.ENABLED]
+            if refused:
+                raise MotorSetupError(f"motors did not enable: {', '.join(refused)}")
+            zeros = np.zeros(len(self.motors))
+            self._cycle(np.clip(self.positions, self._lower, self._upper), zeros, zeros, zeros, track=False)
+            self._check_inside_limits()
+            self.setpoints = np.clip(self.positions, self._lower, self._upper)
+            ramp = max(1, math.ceil(self.settings.enable_ramp_s / self.period_s))
+            for k in range(1, ramp + 1):
+                self._cycle(self.setpoints, zeros, self._kp * (k / ramp), self._kd * (k / ramp), track=False)
+        except MotorSetupError:
+            if self.phase is Phase.ENABLED:
+                self.report = self._disable_all("enable refused")
+            self.phase = Phase.OFF
+            raise
+        return self.state()
+
+    def _check_inside_limits(self) -> None:
+        outside = [
+            f"{self.labels[i]} at {q:.3f} (soft limits [{self._lower[i]:g}, {self._upper[i]:g}])"
+            for i, q in enumerate(self.positions)
+            if not self._lower[i] <= q <= self._upper[i]
+        ]
+        if outside:
+            raise MotorSetupError(
+                f"joints outside their soft limits: {'; '.join(outside)}. The motors stay disabled: move the joints inside "
+                f"by hand, or fix zero_offset / direction in {self.table.source}"
+            )
+
+    # --- control ------------------------------------------------------------------------------------------
+
+    def command(self, targets) -> CommandResult:
+        """One control cycle toward ``targets`` (joint units, table order), limited to the table's soft limits and rate."""
+        if self.trip is not None:
+            raise SafeStateError(self.trip)
+        if self.phase not in (Phase.ENABLED, Phase.DRY_RUN):
+            raise BridgeError(f"command() needs an enabled bus, this one is {self.phase.value}: call enable() first")
+        q, v, limited = self._limit(targets)
+        if self.phase is Phase.DRY_RUN:
+            self.dry_run_frames = {self.joints[i]: self._mit_frame(i, q[i], v[i], self._kp[i], self._kd[i]) for i in range(len(q))}
+            log.info("dry run cycle %d: setpoints %s", self.cycle + 1, np.array2string(q, precision=4))
+            self._refresh()
+        else:
+            self._cycle(q, v, self._kp, self._kd, track=True)
+        self.setpoints = q
+        return CommandResult(q.copy(), self.state(), limited)
+
+    def hold(self) -> CommandResult:
+        return self.command(self.setpoints)
+
+    def state(self) -> JointState:
+        return JointState(
+            positions=self.positions.copy(),
+            velocities=self.velocities.copy(),
+            torques=self.torques.copy(),
+            temperatures=self.temperatures.copy(),
+            ages_s=np.array(self.watchdog.ages(time.monotonic())),
+            states=tuple(self.states),
+            cycle=self.cycle,
+        )
+
+    def _limit(self, targets) -> tuple[np.ndarray, np.ndarray, tuple[tuple[str, str], ...]]:
+        """Soft limits then rate limit, from the last setpoint; non-finite targets hold."""
+        try:
+            t = np.array(targets, dtype=float)
+        except (TypeError, ValueError) as err:
+            raise BridgeError(f"joint targets must be numbers: {err}") from None
+        if t.shape != self.setpoints.shape:
+            raise BridgeError(f"expected {len(self.joints)} joint targets in the table's order ({', '.join(self.joints)}), got shape {t.shape}")
+        why: list[tuple[str, str]] = []
+        bad = ~np.isfinite(t)
+        t[bad] = self.setpoints[bad]
+        why += [(self.joints[i], "not finite: held") for i in np.flatnonzero(bad)]
+        clipped = np.clip(t, self._lower, self._upper)
+        why += [(self.joints[i], f"{t[i]:g} outside [{self._lower[i]:g}, {self._upper[i]:g}]: clamped") for i in np.flatnonzero(clipped != t)]
+        step = np.clip(clipped - self.setpoints, -self._max_step, self._max_step)
+        why += [(self.joints[i], "faster than max_velocity: rate-limited") for i in np.flatnonzero(step != clipped - self.setpoints)]
+        q = np.clip(self.setpoints + step, self._lower, self._upper)
+        merged: dict[str, list[str]] = {}
+        for joint, reason in why:
+            merged.setdefault(joint, []).append(reason)
+        limited = tuple((joint, "; ".join(reasons)) for joint, reasons in merged.items())
+        if limited:
+            log.debug("limited: %s", limited)
+        return q, step / self.period_s, limited
+
+    def _mit_frame(self, i: int, q: float, v: float, kp: float, kd: float) -> Frame:
+        """The last line of defence: refuse to build any frame outside the table's limits."""
+        m = self.motors[i]
+        ok = (
+            math.isfinite(q)
+            and m.lower <= q <= m.upper
+            and abs(v) <= m.max_velocity * (1 + 1e-9)
+            and 0.0 <= kp <= m.kp
+            and 0.0 <= kd <= max(m.kd, self.settings.damping_kd)
+        )
+        if not ok:
+            raise BridgeError(f"refusing to send {m.joint} q={q!r} v={v!r} kp={kp!r} kd={kd!r}: outside the table's limits")
+        v = max(-m.max_velocity, min(m.max_velocity, v))
+        return encode_mit(m.motor_id, m.ranges, MitCommand(m.to_motor(q), m.velocity_to_motor(v), kp, kd, 0.0))
+
+    def _cycle(self, q, v, kp, kd, *, track: bool) -> None:
+        """Send one MIT frame per motor, read the replies, let the watchdog judge; trip -> safe state."""
+        frames = {i: self._mit_frame(i, q[i], v[i], kp[i], kd[i]) for i in range(len(self.motors))}
+        self._pace()
+        self.cycle += 1
+        try:
+            answered = self._exchange(frames, self._on_feedback)
+            errors = (self.positions - q) * self._scale if track else None  # motor rad
+            trip = self.watchdog.end_cycle(self.cycle, time.monotonic(), answered, self.states, errors, expect_enabled=True)
+        except _Tripped as tripped:
+            trip = tripped.trip
+        if trip is not None:
+            self._fail_safe(trip)
+
+    def _refresh(self) -> None:
+        """A dry-run cycle: ask every motor for its state without commanding it."""
+        frames = {i: encode_register(m.motor_id, RegisterOp.REFRESH) for i, m in enumerate(self.motors)}
+        self._pace()
+        self.cycle += 1
+        try:
+            answered = self._exchange(frames, self._on_feedback)
+            trip = self.watchdog.end_cycle(self.cycle, time.monotonic(), answered, self.states, None, expect_enabled=False)
+        except _Tripped as tripped:
+            trip = tripped.trip
+        if trip is not None:
+            self.trip, self.phase = trip, Phase.OFF
+            self.report = ShutdownReport(f"watchdog: {trip}", False, False, (), ())
+            raise SafeStateError(trip)
+
+    def _pace(self) -> None:
+        wait = self._tick + self.period_s - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        self._tick = time.monotonic()
+
+    # --- safe state and shutdown --------------------------------------------------------------------------
+
+    def _fail_safe(self, trip: Trip) -> None:
+        self.trip = Trip(trip.kind, trip.detail, trip.joint, self.cycle)
+        log.error("watchdog tripped: %s", self.trip)
+        self.report = self._damp_and_disable(f"watchdog: {self.trip}")
+        raise SafeStateError(self.trip)
+
+    def estop(self) -> ShutdownReport:
+        """Damp every motor now (kp = 0, kd > 0), then disable; ``done`` only once every frame was answered."""
+        return self.shutdown("e-stop", park=False)
+
+    def shutdown(self, reason: str = "shutdown", park: bool = True) -> ShutdownReport:
+        """Hold, park at a safe speed to the rest pose, then disable; damp instead when parking is impossible."""
+        if self.phase is Phase.OFF:
+            return self.report
+        if self.phase is not Phase.ENABLED:  # nothing was enabled
+            self.phase = Phase.OFF
+            self.report = ShutdownReport(reason, False, False, (), ())
+            return self.report
+        log.info("shutting down (%s)", reason)
+        if park:
+            try:
+                if self._park():
+                    self.report = self._disable_all(reason, parked=True)
+                    return self.report
+                reason += "; parking timed out"
+            except SafeStateError:
+                return self.report  # the watchdog already damped and disabled
+        self.report = self._damp_and_disable(reason)
+        return self.report
+
+    def _park(self) -> bool:
+        speed_step = self.settings.park_speed * self._max_step
+        tolerance = np.array([m.park_tolerance for m in self.motors])
+        deadline = time.monotonic() + self.settings.park_timeout_s
+        while time.monotonic() < deadline:
+            gap = self._rest - self.setpoints
+            q = np.where(np.abs(gap) <= speed_step, self._rest, self.setpoints + np.clip(gap, -speed_step, speed_step))
+            self._cycle(q, (q - self.setpoints) / self.period_s, self._kp, self._kd, track=True)
+            self.setpoints = q
+            if np.array_equal(q, self._rest) and np.all(np.abs(self.positions - self._rest) * self._scale <= tolerance):
+                return True
+        return False
+
+    def _damp_and_disable(self, reason: str) -> ShutdownReport:
+        """Damping (kp = 0, kd > 0) for ``damping_s`` so the arm sinks slowly instead of falling, then disable."""
+        n = len(self.motors)
+        kd = np.full(n, self.settings.damping_kd)
+        zeros = np.zeros(n)
+        answered_any: set[int] = set()
+        end = time.monotonic() + self.settings.damping_s
+        dead: set[str] = set()
+        first = True
+        while True:
+            hold = np.clip(np.where(np.isfinite(self.positions), self.positions, self.setpoints), self._lower, self._upper)
+            frames = {i: self._mit_frame(i, hold[i], zeros[i], 0.0, kd[i]) for i in range(n)}
+            if not first:  # the first damping frames go out at once, in the cycle that tripped
+                self._pace()
+            first = False
+            self.cycle += 1
+            answered_any |= self._exchange(frames, self._on_feedback, dead=dead)
+            if time.monotonic() >= end or len(dead) == len(self._buses):
+                break
+        report = self._disable_all(reason, dead=dead)
+        missing = tuple(j for i, j in enumerate(self.joints) if i not in answered_any and j not in report.disabled)
+        return ShutdownReport(reason, False, True, report.disabled, tuple(sorted(set(report.unanswered) | set(missing), key=self.joints.index)))
+
+    def _disable_all(self, reason: str, *, parked: bool = False, dead: set[str] | None = None) -> ShutdownReport:
+        dead = set() if dead is None else dead
+        answered = self._system_round(SystemCommand.DISABLE, strict=False, dead=dead)
+        self.phase = Phase.OFF
+        disabled = tuple(self.joints[i] for i in sorted(answered) if self.states[i] is not MotorState.ENABLED)
+        unanswered = tuple(j for j in self.joints if j not in disabled)
+        if unanswered:
+            log.error("no disable confirmation from: %s", ", ".join(unanswered))
+        return ShutdownReport(reason, parked, False, disabled, unanswered)
+
+    # --- exchanges ----------------------------------------------------------------------------------------
+
+    def _system_round(self, command: SystemCommand, *, strict: bool = True, dead: set[str] | None = None) -> set[int]:
+        return self._feedback_round(lambda m: encode_system(m.motor_id, command), command.name.lower(), strict, dead)
+
+    def _feedback_round(self, make: Callable, what: str, strict: bool = True, dead: set[str] | None = None) -> set[int]:
+        """Send ``make(motor)`` to every motor, retrying the silent ones; strict: raise naming who stayed silent."""
+        answered: set[int] = set()
+        for _ in range(SETUP_TRIES):
+            missing = [i for i in range(len(self.motors)) if i not in answered]
+            if not missing:
+                break
+            frames = {i: make(self.motors[i]) for i in missing}
+            try:
+                answered |= self._exchange(frames, self._on_feedback, dead=dead)
+            except _Tripped as tripped:
+                raise MotorSetupError(f"{what} failed: {tripped.trip}") from None
+        if strict:
+            self._raise_silent(answered, what)
+        return answered
+
+    def _register_round(self, op: RegisterOp, rid: Register, value: int | float = 0, only: set[int] | None = None) -> dict:
+        targets = set(range(len(self.motors))) if only is None else only
+        replies: dict[int, object] = {}
+
+        def take(i: int, msg: can.Message) -> bool:
+            try:
+                reply = decode_register(msg.data)
+            except ProtocolError:
+                return False  # a late feedback frame, not this reply
+            if reply.motor_id != self.motors[i].motor_id or reply.op is not op or reply.rid != rid:
+                return False
+            replies[i] = reply
+            return True
+
+        for _ in range(SETUP_TRIES):
+            missing = targets - set(replies)
+            if not missing:
+                break
+            frames = {i: encode_register(self.motors[i].motor_id, op, rid, value) for i in missing}
+            try:
+                self._exchange(frames, take)
+            except _Tripped as tripped:
+                raise MotorSetupError(f"register {rid.name} {op.name.lower()} failed: {tripped.trip}") from None
+        self._raise_silent(set(replies) | (set(range(len(self.motors))) - targets), f"{rid.name} register {op.name.lower()}")
+        return replies
+
+    def _raise_silent(self, answered: set[int], what: str) -> None:
+        silent = [i for i in range(len(self.motors)) if i not in answered]
+        if silent:
+            names = ", ".join(self.labels[i] for i in silent)
+            raise MotorSilentError(
+                f"no answer to {what} ({SETUP_TRIES} tries) from {names}: check power, CAN wiring and termination, "
+                f"and that id / master id match {self.table.source}",
+                tuple(self.joints[i] for i in silent),
+            )
+
+    def _exchange(self, frames: dict[int, Frame], take: Callable[[int, can.Message], bool], dead: set[str] | None = None) -> set[int]:
+        """Send one frame per motor, then read until each has answered or the reply timeout passes.
+
+        With ``dead`` (the safe-state path) failures are tolerated: a channel whose send or
+        receive fails is added to ``dead`` and skipped; otherwise they raise ``_Tripped``.
+        """
+        tolerant = dead is not None
+        dead = set() if dead is None else dead
+        self._receive(take, None, dead, tolerant)  # what arrived before these requests answers none of them
+        sent: set[int] = set()
+        for i, frame in frames.items():
+            ch = self._channel_of[i]
+            if ch in dead:
+                continue
+            msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False)
+            try:
+                self._buses[ch].send(msg, timeout=self.send_timeout_s)
+            except can.CanError as err:
+                if not tolerant:
+                    raise _Tripped(Watchdog.can_error(err, f"sending to {self.labels[i]}", self.cycle)) from None
+                dead.add(ch)
+                continue
+            self.frames_sent += 1
+            sent.add(i)
+        return self._receive(take, sent, dead, tolerant)
+
+    def _receive(self, take, expected: set[int] | None, dead: set[str], tolerant: bool) -> set[int]:
+        """Route incoming frames until ``expected`` all answered (None: only drain what is queued)."""
+        answered: set[int] = set()
+        deadline = time.monotonic() + self.reply_timeout_s
+        live = [(ch, bus) for ch, bus in self._buses.items() if ch not in dead]
+        while live and (expected is None or not expected <= answered):
+            timeout = 0.0 if expected is None else max(0.0, deadline - time.monotonic())
+            got = None
+            for ch, bus in live:
+                try:
+                    msg = bus.recv(timeout if len(live) == 1 else 0.0)
+                except can.CanError as err:
+                    if not tolerant:
+                        raise _Tripped(Watchdog.can_error(err, f"receiving on {ch}", self.cycle)) from None
+                    dead.add(ch)
+                    live = [(c, b) for c, b in live if c != ch]
+                    break
+                if msg is not None:
+                    got = (ch, msg)
+                    break
+            if got is not None:
+                i = self._route(*got, tolerant)
+                try:
+                    took = i is not None and take(i, got[1])
+                except _Tripped:
+                    if not tolerant:
+                        raise
+                    took = False  # in the safe state an odd reply changes nothing
+                if took and (expected is None or i in expected):
+                    answered.add(i)
+            elif expected is None or time.monotonic() >= deadline:
+                break
+            elif len(live) > 1:
+                time.sleep(0.0002)  # several channels: poll them in turn
+        return answered
+
+    def _route(self, ch: str, msg: can.Message, tolerant: bool) -> int | None:
+        if msg.is_error_frame:
+            self.error_frames += 1
+            trip = Watchdog.error_frame(msg, ch, self.cycle)
+            if trip is not None and not tolerant:
+                raise _Tripped(trip)
+            return None
+        return self._by_reply.get((ch, msg.arbitration_id))
+
+    def _on_feedback(self, i: int, msg: can.Message) -> bool:
+        m = self.motors[i]
+        try:
+            fb = decode_feedback(msg.data, m.ranges)
+        except ProtocolError as err:
+            raise _Tripped(Trip(TripKind.BAD_FRAME, f"{self.labels[i]}: {err}", m.joint, self.cycle)) from None
+        if fb.motor_id != m.motor_id & 0xF:
+            raise _Tripped(Trip(TripKind.BAD_FRAME, f"reply on master id 0x{m.master_id:02X} names motor 0x{fb.motor_id:X}, expected {self.labels[i]}", m.joint, self.cycle))
+        self.positions[i] = m.to_joint(fb.position)
+        self.velocities[i] = m.velocity_to_joint(fb.velocity)
+        self.torques[i] = fb.torque
+        self.temperatures[i] = fb.t_rotor
+        self.states[i] = fb.state
+        self.watchdog.replied(i, time.monotonic())
+        return True

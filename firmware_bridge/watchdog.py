@@ -1,0 +1,106 @@
+"""When the bridge must stop: the watchdog's rules, as plain logic the bus feeds once per cycle.
+
+A trip is raised in the control cycle that observes it, and the bus sends the
+safe-state frames in that same cycle, so the robot is safe within two control
+periods of the fault (one to see it, one to act at the latest):
+
+- a fault nibble (0x8 and above) in any reply, or an enabled motor reporting
+  itself disabled (it reset, or its own TIMEOUT fired);
+- feedback stale: more than ``max_missed_replies`` replies missed in a row,
+  or a motor's last reply older than ``max_feedback_age_ms``;
+- a tracking error beyond the motor's bound (a stuck or overloaded joint);
+- a bus-off error frame (CAN_ERR_BUSOFF): python-can's ``bus.state`` is not
+  implemented by socketcan or virtual buses, so error frames are watched instead;
+- a send or receive error (ENOBUFS, ENETDOWN... as ``can.CanError``);
+- a reply that does not decode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+import can
+
+from firmware_bridge.motor_table import BridgeSettings, JointMotor
+from firmware_bridge.protocol import CAN_ERR_BUSOFF, MotorState
+
+
+class TripKind(Enum):
+    MOTOR_FAULT = "motor fault"
+    MOTOR_DISABLED = "motor disabled itself"
+    STALE_FEEDBACK = "stale feedback"
+    TRACKING_ERROR = "tracking error"
+    BUS_OFF = "bus-off"
+    CAN_ERROR = "CAN send/receive failed"
+    BAD_FRAME = "undecodable reply"
+
+
+@dataclass(frozen=True)
+class Trip:
+    kind: TripKind
+    detail: str
+    joint: str | None = None
+    cycle: int = -1  # the control cycle that observed it
+
+    def __str__(self) -> str:
+        return f"{self.kind.value} (cycle {self.cycle}): {self.detail}"
+
+
+class Watchdog:
+    """Per-motor reply bookkeeping and the trip rules; holds no I/O."""
+
+    def __init__(self, motors: Sequence[JointMotor], settings: BridgeSettings, labels: Sequence[str], now: float):
+        self.motors, self.settings, self.labels = tuple(motors), settings, tuple(labels)
+        self.missed = [0] * len(self.motors)  # consecutive cycles without a reply
+        self.last_reply = [now] * len(self.motors)
+
+    def replied(self, i: int, now: float) -> None:
+        self.missed[i] = 0
+        self.last_reply[i] = now
+
+    def ages(self, now: float) -> list[float]:
+        return [now - t for t in self.last_reply]
+
+    def end_cycle(
+        self,
+        cycle: int,
+        now: float,
+        answered: set[int],
+        states: Sequence[MotorState],
+        tracking_errors: Sequence[float] | None,
+        expect_enabled: bool,
+    ) -> Trip | None:
+        """The first rule this cycle breaks, or None. ``tracking_errors`` in motor rad, None to skip."""
+        for i in range(len(self.motors)):
+            if i not in answered:
+                self.missed[i] += 1
+        for i in sorted(answered):
+            if states[i].is_fault:
+                return Trip(TripKind.MOTOR_FAULT, f"{self.labels[i]} reports {states[i].name} (0x{states[i]:X})", self.motors[i].joint, cycle)
+            if expect_enabled and states[i] is MotorState.DISABLED:
+                return Trip(TripKind.MOTOR_DISABLED, f"{self.labels[i]} reports DISABLED while commanded", self.motors[i].joint, cycle)
+        max_age = self.settings.max_feedback_age_ms * 1e-3
+        for i, age in enumerate(self.ages(now)):
+            if self.missed[i] > self.settings.max_missed_replies or age > max_age:
+                detail = f"{self.labels[i]} missed {self.missed[i]} replies in a row, last reply {age * 1e3:.0f} ms ago"
+                return Trip(TripKind.STALE_FEEDBACK, detail, self.motors[i].joint, cycle)
+        if tracking_errors is not None:
+            for i in sorted(answered):
+                bound = self.motors[i].max_tracking_error
+                if abs(tracking_errors[i]) > bound:
+                    detail = f"{self.labels[i]} is {abs(tracking_errors[i]):.3f} rad from its setpoint (bound {bound:g}): stuck or overloaded"
+                    return Trip(TripKind.TRACKING_ERROR, detail, self.motors[i].joint, cycle)
+        return None
+
+    @staticmethod
+    def error_frame(msg: can.Message, channel: str, cycle: int) -> Trip | None:
+        """A bus-off error frame trips; other error frames (warnings, passive) do not."""
+        if msg.is_error_frame and msg.arbitration_id & CAN_ERR_BUSOFF:
+            return Trip(TripKind.BUS_OFF, f"controller on {channel} went bus-off (error frame 0x{msg.arbitration_id:03X})", None, cycle)
+        return None
+
+    @staticmethod
+    def can_error(err: can.CanError, what: str, cycle: int) -> Trip:
+        return Trip(TripKind.CAN_ERROR, f"{what}: {err}", None, cycle)  # python-can's message carries the error code

@@ -1,0 +1,190 @@
+"""Every injected fault reaches the safe state within two control periods, with the reason reported.
+
+"Within two control periods" is counted in control cycles, not wall time: the
+fault is injected between cycle k and k+1, and the trip must be observed by
+cycle k+2, with the damping frames following at once. The frame log checks it
+on the wire too: after the fault no motor receives more than two ordinary
+command frames before it receives damping (kp = 0, kd > 0) and then disable.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from firmware_bridge.errors import SafeStateError
+from firmware_bridge.protocol import MotorState, Register
+from firmware_bridge.virtual_firmware import Physics
+from firmware_bridge.watchdog import TripKind
+
+START = [0.2, 0.1, 0.3, -0.2, 0.1, 0.3, 0.02, -0.2, 0.1, 0.3, 0.2, -0.1, -0.3, 0.02]
+
+
+def run_until_trip(r, inject, targets=None, cycles: int = 60):
+    """Enable, run 3 cycles, inject the fault, command until the watchdog trips; returns (trip, k, t_inject)."""
+    r.bus.open()
+    r.bus.enable()
+    targets = np.array(START) if targets is None else targets
+    for _ in range(3):
+        r.bus.command(targets)
+    k, t_inject = r.bus.cycle, time.time()
+    inject(r)
+    with pytest.raises(SafeStateError) as err:
+        for _ in range(cycles):
+            r.bus.command(targets)
+    return err.value.trip, k, t_inject
+
+
+def frames_after(r, t_inject):
+    """Per joint, the kinds of command frames sent after the fault: 'move', 'damp', 'DISABLE'."""
+    by_id = {m.motor_id: m for m in r.table.motors}
+    from firmware_bridge.protocol import decode_mit, decode_system
+
+    out = {j: [] for j in r.table.joints}
+    for msg in r.log.snapshot():
+        m = by_id.get(msg.arbitration_id)
+        if m is None or msg.timestamp < t_inject:
+            continue
+        cmd = decode_system(msg.data)
+        if cmd is not None:
+            out[m.joint].append(cmd.name)
+        else:
+            f = decode_mit(msg.data, m.ranges)
+            out[m.joint].append("damp" if f.kp == 0.0 and f.kd > 0.0 else "move")
+    return out
+
+
+def assert_safe_within_two_periods(r, trip, k, t_inject, kind, joint=None):
+    assert trip.kind is kind, trip
+    assert trip.joint == joint
+    assert k < trip.cycle <= k + 2, f"tripped at cycle {trip.cycle}, fault injected after cycle {k}"
+    report = r.bus.report
+    assert report.damped and not report.parked and report.reason.startswith("watchdog:")
+    for j, kinds in frames_after(r, t_inject).items():
+        moves = [i for i, x in enumerate(kinds) if x == "move"]
+        assert len(moves) <= 2, f"{j} got {len(moves)} command frames after the fault"
+        if "damp" in kinds:
+            assert all(i < kinds.index("damp") for i in moves)  # damping follows the last move at once
+        if j in report.disabled:
+            assert kinds[-1] == "DISABLE"  # and the motors that can still hear are disabled at the end
+
+
+@pytest.mark.parametrize("fault", [MotorState.ROTOR_OVERHEAT, MotorState.MOS_OVERHEAT, MotorState.OVERCURRENT, MotorState.COMMUNICATION_LOST])
+def test_fault_nibble(rig, fault):
+    with rig(positions=START) as r:
+        trip, k, t0 = run_until_trip(r, lambda r: r.firmware.inject_fault("left_joint4", fault))
+        assert_safe_within_two_periods(r, trip, k, t0, TripKind.MOTOR_FAULT, "left_joint4")
+        assert fault.name in str(trip) and "left_joint4 (id 0x04" in str(trip)
+        states = r.firmware.states()
+        assert states["left_joint4"] is fault
+        assert all(s is MotorState.DISABLED for j, s in states.items() if j != "left_joint4")
+        assert r.bus.report.done
+
+
+def test_motor_goes_silent(rig):
+    with rig(positions=START) as r:
+        trip, k, t0 = run_until_trip(r, lambda r: r.firmware.silence("right_joint2"))
+        assert_safe_within_two_periods(r, trip, k, t0, TripKind.STALE_FEEDBACK, "right_joint2")
+        assert "missed 2 replies in a row" in trip.detail
+        assert r.bus.report.unanswered == ("right_joint2",) and not r.bus.report.done
+
+
+def test_all_replies_of_a_motor_dropped(rig):
+    with rig(positions=START) as r:
+        trip, k, t0 = run_until_trip(r, lambda r: r.firmware.drop_replies(1.0, "left_gripper"))
+        assert_safe_within_two_periods(r, trip, k, t0, TripKind.STALE_FEEDBACK, "left_gripper")
+
+
+def test_one_dropped_reply_is_tolerated_and_aged(rig):
+    with rig(positions=START) as r:
+        r.bus.open()
+        r.bus.enable()
+        r.firmware.drop_replies(1.0, "right_joint6")
+        result = r.bus.command(np.array(START))
+        r.firmware.drop_replies(0.0, "right_joint6")
+        i = r.table.joints.index("right_joint6")
+        assert r.bus.watchdog.missed[i] == 1
+        assert result.state.ages_s[i] > np.delete(result.state.ages_s, i).max()  # its feedback is the oldest
+        for _ in range(3):
+            result = r.bus.command(np.array(START))
+        assert r.bus.trip is None and r.bus.watchdog.missed[i] == 0
+
+
+def test_replies_delayed_beyond_the_reply_timeout(rig):
+    with rig(positions=START) as r:
+        trip, k, t0 = run_until_trip(r, lambda r: r.firmware.delay_replies(1.0, 1.0, "left_joint1"))
+        assert_safe_within_two_periods(r, trip, k, t0, TripKind.STALE_FEEDBACK, "left_joint1")
+
+
+def test_random_reply_loss_trips_when_feedback_goes_stale(rig):
+    with rig(positions=START, seed=3) as r:
+        trip, k, t0 = run_until_trip(r, lambda r: r.firmware.drop_replies(0.6), cycles=200)
+        assert trip.kind is TripKind.STALE_FEEDBACK and trip.cycle > k
+        # the first motor to miss one reply more than tolerated trips it, not a later one
+        assert f"missed {r.table.bridge.max_missed_replies + 1} replies in a row" in trip.detail
+
+
+def test_stuck_joint_trips_on_tracking_error(rig):
+    with rig(positions=START) as r:
+        target = np.array(START)
+        target[8] = 1.5  # right_joint2 is told to move 1.4 rad; it is jammed
+        r.bus.open()
+        r.bus.enable()
+        r.firmware.stick("right_joint2")
+        stuck_at = r.firmware.positions()["right_joint2"]
+        sent = []
+        with pytest.raises(SafeStateError) as err:
+            for _ in range(200):
+                sent.append((r.bus.cycle + 1, r.bus.command(target).sent[8]))
+        trip = err.value.trip
+        assert trip.kind is TripKind.TRACKING_ERROR and trip.joint == "right_joint2"
+        bound = r.table.motor("right_joint2").max_tracking_error
+        first_over = next(c for c, q in sent + [(r.bus.cycle, np.inf)] if abs(q - stuck_at) > bound)
+        assert trip.cycle <= first_over + 2
+        assert "stuck or overloaded" in trip.detail
+
+
+def test_overheating_under_load_trips(rig):
+    hot = Physics(inertia=0.03, viscous=0.1, coulomb=0.1, gravity=2.0, rated_torque=0.5, thermal_s=2.0)
+    with rig(positions=START, physics={"left_joint2": hot}) as r:
+        r.firmware.motor("left_joint2").registers[Register.OT_VALUE] = 40.0
+        target = np.array(START)
+        target[1] = 1.2  # hold the upper arm out against gravity: the motor heats up
+        r.bus.open()
+        r.bus.enable()
+        with pytest.raises(SafeStateError) as err:
+            for _ in range(1000):
+                r.bus.command(target)
+        trip = err.value.trip
+        assert trip.kind is TripKind.MOTOR_FAULT and trip.joint == "left_joint2"
+        assert r.bus.temperatures[1] > 30
+        assert "ROTOR_OVERHEAT" in trip.detail or "MOS_OVERHEAT" in trip.detail
+
+
+def test_bus_off(rig):
+    with rig(positions=START) as r:
+        trip, k, t0 = run_until_trip(r, lambda r: r.firmware.bus_off())
+        assert_safe_within_two_periods(r, trip, k, t0, TripKind.BUS_OFF)
+        assert "bus-off" in str(trip)
+        assert set(r.bus.report.unanswered) == set(r.table.joints)  # nobody can answer: the motors' TIMEOUT takes over
+
+
+def test_send_buffer_full(rig):
+    with rig(positions=START, send_timeout_s=0.01) as r:
+        trip, k, t0 = run_until_trip(r, lambda r: r.firmware.jam())
+        assert_safe_within_two_periods(r, trip, k, t0, TripKind.CAN_ERROR)
+        assert "Could not send message" in trip.detail
+
+
+def test_interface_down_leaves_the_motors_to_their_timeout(rig, table_with):
+    import dataclasses
+
+    table = dataclasses.replace(table_with(), motor_timeout_ms=50.0)
+    with rig(table, positions=START) as r:
+        trip, k, t0 = run_until_trip(r, lambda r: r.bus.can_buses[r.channel].shutdown())  # like ENETDOWN
+        assert_safe_within_two_periods(r, trip, k, t0, TripKind.CAN_ERROR)
+        assert "closed bus" in trip.detail and not r.bus.report.done
+        time.sleep(0.3)  # the motors hear nothing: their own TIMEOUT (50 ms) disables them
+        assert set(r.firmware.states().values()) == {MotorState.COMMUNICATION_LOST}
