@@ -6,7 +6,7 @@ Only tensors, strings, numbers, lists and dicts: no pickled objects. Keys:
     config           KinRTConfig as a dict
     state_dict       parameter name -> tensor
     norm_stats       {"state": {mean,std,q01,q99}, "actions": {...}} (lists of D floats)
-    tokenizer        kinrt_edge.tokenizer.SPEC
+    tokenizer        kinrt_edge.tokenizer.Tokenizer.spec() (word list included)
     camera_names     list[str]
     joint_names      list[str]
     action_mode      "delta" | "absolute"; delta_mask: list[bool] (True = relative to the current state)
@@ -26,7 +26,8 @@ import torch
 from export.config import KinRTConfig, preset
 from export.model import KinRTPolicy, init_weights
 from kinrt_edge import joints, tokenizer
-from kinrt_edge.errors import CheckpointError
+from kinrt_edge.errors import CheckpointError, KinRTError
+from kinrt_edge.tokenizer import Tokenizer
 from kinrt_edge.normalize import NormStats
 
 CHECKPOINT_VERSION = 1
@@ -41,6 +42,7 @@ class Checkpoint:
     joint_names: tuple[str, ...] = joints.JOINT_NAMES
     delta_mask: tuple[bool, ...] = joints.DELTA_MASK
     extra: dict = field(default_factory=dict)
+    tokenizer: Tokenizer = tokenizer.DEFAULT
 
     @property
     def config(self) -> KinRTConfig:
@@ -56,7 +58,7 @@ def save_checkpoint(ckpt: Checkpoint, path: str | Path) -> None:
         "config": cfg.to_dict(),
         "state_dict": {k: v.detach().cpu().contiguous() for k, v in ckpt.model.state_dict().items()},
         "norm_stats": {"state": ckpt.state_stats.to_dict(), "actions": ckpt.action_stats.to_dict()},
-        "tokenizer": dict(tokenizer.SPEC),
+        "tokenizer": ckpt.tokenizer.spec(),
         "camera_names": list(cfg.camera_names),
         "joint_names": list(ckpt.joint_names),
         "action_mode": cfg.action_mode,
@@ -88,9 +90,13 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(f"{path} is not a KinRT checkpoint (no kind={KIND!r}); make one with `kinrt-edge init-checkpoint` or `kinrt-edge train`")
     if payload.get("format_version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path} has checkpoint format {payload.get('format_version')}, this kinrt-edge reads {CHECKPOINT_VERSION}")
-    if payload.get("tokenizer", {}).get("type") != tokenizer.SPEC["type"]:
-        raise CheckpointError(f"{path} uses tokenizer {payload.get('tokenizer')}, this kinrt-edge has {tokenizer.SPEC}")
+    try:
+        tok = Tokenizer.from_spec(payload.get("tokenizer"))
+    except KinRTError as err:
+        raise CheckpointError(f"{path}: {err}") from None
     cfg = KinRTConfig.from_dict(payload["config"])
+    if cfg.vocab_size != tok.vocab_size:
+        raise CheckpointError(f"{path}: config vocab_size {cfg.vocab_size} != tokenizer vocabulary {tok.vocab_size}")
     model = KinRTPolicy(cfg)
     missing, unexpected = model.load_state_dict(payload["state_dict"], strict=False)
     if missing or unexpected:
@@ -104,6 +110,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         joint_names=tuple(payload["joint_names"]),
         delta_mask=tuple(payload["delta_mask"]),
         extra=payload.get("extra", {}),
+        tokenizer=tok,
     )
 
 

@@ -28,7 +28,7 @@ class KinRTConfig:
     head_dim: int = 256
     mlp_dim: int = 16384
     max_tokens: int = 200          # prompt tokens (text + discretized state)
-    vocab_size: int = tokenizer.VOCAB_SIZE
+    vocab_size: int = tokenizer.DEFAULT.vocab_size  # must equal the checkpoint tokenizer's
     rope_theta: float = 10_000.0
 
     # --- action-expert stream: same heads/head_dim as the prefix (joint attention), own widths
@@ -100,12 +100,14 @@ class KinRTConfig:
 PRESETS: dict[str, dict] = {
     # Tests: exports in seconds.
     "tiny": dict(image_size=32, patch_size=8, vit_width=32, vit_depth=1, vit_heads=2, vit_mlp_dim=64,
-                 width=64, depth=2, num_heads=2, num_kv_heads=1, head_dim=16, mlp_dim=128, max_tokens=64,
+                 width=64, depth=2, num_heads=2, num_kv_heads=1, head_dim=16, mlp_dim=128, max_tokens=48,
                  expert_width=32, expert_mlp_dim=64, router_type="mlp", router_hidden=32),
     # The embedded demo: small images, few tokens, narrow widths; a whole chunk well under 100 ms on 2 cores.
-    "demo": dict(image_size=64, patch_size=16, vit_width=96, vit_depth=2, vit_heads=3, vit_mlp_dim=256,
-                 width=192, depth=3, num_heads=3, num_kv_heads=1, head_dim=64, mlp_dim=768, max_tokens=64,
-                 expert_width=96, expert_mlp_dim=384, router_type="mlp", router_hidden=128),
+    # Sized so `kinrt-edge train` runs thousands of steps in an hour on 2 cores (~0.6 GFLOP per sample,
+    # forward + backward): 16 tokens per camera, 48 prompt tokens (the longest sim prompt + state is ~36).
+    "demo": dict(image_size=64, patch_size=16, vit_width=64, vit_depth=2, vit_heads=2, vit_mlp_dim=128,
+                 width=128, depth=3, num_heads=2, num_kv_heads=1, head_dim=64, mlp_dim=512, max_tokens=48,
+                 expert_width=64, expert_mlp_dim=256, router_type="mlp", router_hidden=64),
     # The paper's widths (SigLIP So400m/14 @224, Gemma-2B prefix, Gemma-300M action expert, 18 layers).
     "paper": dict(),
 }

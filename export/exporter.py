@@ -24,7 +24,6 @@ from export.checkpoint import Checkpoint, load_checkpoint
 from export.graphs import ExpertGraph, FoldedFFN, PrefixGraph
 from export.parity import check_parity, parity_samples
 from export import bundle_writer
-from kinrt_edge import tokenizer
 from kinrt_edge.bundle import BUNDLE_VERSION, KIND, MANIFEST_NAME
 from kinrt_edge.errors import ExportError
 
@@ -124,7 +123,7 @@ def export_bundle(
             "action_mode": cfg.action_mode,
             "delta_mask": list(ckpt.delta_mask),
             "norm_stats": {"state": ckpt.state_stats.to_dict(), "actions": ckpt.action_stats.to_dict()},
-            "tokenizer": dict(tokenizer.SPEC),
+            "tokenizer": ckpt.tokenizer.spec(),
             "graphs": graphs,
             "weight_sharing": sharing,
             "quantization": None,

@@ -92,7 +92,12 @@ class MoEFFN(nn.Module):
     def forward(self, x: torch.Tensor, expert_weights: torch.Tensor | None) -> torch.Tensor:
         if len(self.experts) == 0:
             return self.shared(x)
-        routed = sum(expert_weights[:, k, None, None] * expert(x) for k, expert in enumerate(self.experts))
+        # Sparse dispatch: each expert runs only on the rows routed to it (eager only; export folds instead).
+        routed = torch.zeros_like(x)
+        for k, expert in enumerate(self.experts):
+            rows = torch.nonzero(expert_weights[:, k]).flatten()
+            if rows.numel():
+                routed = routed.index_add(0, rows, expert_weights[rows, k, None, None] * expert(x[rows]))
         return 0.5 * self.shared(x) + 0.5 * routed
 
 
@@ -281,8 +286,12 @@ class KinRTPolicy(nn.Module):
             vs.append(v)
         return self.prefix_norm(x), torch.stack(ks), torch.stack(vs)
 
-    def route(self, prefix_out, mask, noise: torch.Tensor | None = None, detach: bool = False):
-        """Masked mean pool -> logits -> softmax((g + noise) / tau) -> top-K weights (B, N), renormalized."""
+    def route(self, prefix_out, mask, noise: torch.Tensor | None = None, detach: bool = False, straight_through: bool = False):
+        """Masked mean pool -> logits -> softmax((g + noise) / tau) -> top-K weights (B, N), renormalized.
+
+        ``straight_through`` (implicit-routing baseline): the weights keep their forward value (so the
+        top-1 folding stays exact) but pass the action loss's gradient to the router probabilities.
+        """
         pooled = (prefix_out * mask[..., None]).sum(1) / mask.sum(1, keepdim=True).clamp(min=1)
         logits = self.router(pooled.detach() if detach else pooled)
         if noise is not None:
@@ -290,6 +299,8 @@ class KinRTPolicy(nn.Module):
         probs = (logits / self.cfg.router_temperature).softmax(-1)
         top_w, top_i = probs.topk(self.cfg.top_k, dim=-1)
         weights = torch.zeros_like(probs).scatter(1, top_i, top_w / top_w.sum(-1, keepdim=True))
+        if straight_through:
+            weights = weights + (probs - probs.detach()) * (weights > 0)
         return logits, probs, weights
 
     # ---------------------------------------------------------------- action expert
@@ -323,10 +334,10 @@ class KinRTPolicy(nn.Module):
         return [lambda z, ffn=layer.ffn: ffn(z, expert_weights) for layer in self.expert_layers]
 
     # ---------------------------------------------------------------- end to end
-    def prefix(self, images, image_masks, tokens, token_mask, state=None, router_noise=None, detach_router=False):
+    def prefix(self, images, image_masks, tokens, token_mask, state=None, router_noise=None, detach_router=False, straight_through=False):
         x, mask = self.embed_prefix(images, image_masks, tokens, token_mask, state)
         out, k, v = self.encode_prefix(x, mask)
-        routing = self.route(out, mask, router_noise, detach_router) if self.router is not None else None
+        routing = self.route(out, mask, router_noise, detach_router, straight_through) if self.router is not None else None
         return k, v, mask, routing
 
     @torch.no_grad()
@@ -347,9 +358,14 @@ class KinRTPolicy(nn.Module):
             xs.append(x)
         return torch.stack(xs, 1) if trajectory else x, routing
 
-    def loss(self, obs: dict, actions: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, router_noise=None):
-        """Flow-matching loss: x_t = t*noise + (1-t)*a, target noise - a. Returns (loss, routing)."""
-        k, v, mask, routing = self.prefix(**obs, router_noise=router_noise, detach_router=True)
+    def loss(self, obs: dict, actions: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, router_noise=None, implicit_routing=False):
+        """Flow-matching loss: x_t = t*noise + (1-t)*a, target noise - a. Returns (loss, routing).
+
+        KinRT (default): the router reads the prefix through a stop-gradient and is trained by its own
+        supervised loss. ``implicit_routing``: no stop-gradient, the router learns from the action loss only.
+        """
+        k, v, mask, routing = self.prefix(**obs, router_noise=router_noise, detach_router=not implicit_routing,
+                                          straight_through=implicit_routing)
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
         positions, allowed = self.suffix_geometry(mask)
         pred = self.velocity(x_t, k, v, positions, allowed, self.modulations(t), self.moe_ffns(routing[2] if routing else None))

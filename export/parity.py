@@ -17,7 +17,6 @@ import onnxruntime as ort
 import torch
 
 from export.checkpoint import Checkpoint
-from kinrt_edge import tokenizer
 
 TASK_WORDS = ("handover pen", "pick box", "rotate screwdriver", "pull bottle", "press button")
 
@@ -40,7 +39,7 @@ def parity_samples(ckpt: Checkpoint, n: int, seed: int) -> list[ParitySample]:
     for i in range(n):
         state = rng.uniform(-1, 1, cfg.action_dim).astype(np.float32)  # normalized state
         in_prompt = state if cfg.state_mode == "tokens" else None
-        tokens, token_mask = tokenizer.tokenize(TASK_WORDS[i % len(TASK_WORDS)], cfg.max_tokens, in_prompt)
+        tokens, token_mask = ckpt.tokenizer.tokenize(TASK_WORDS[i % len(TASK_WORDS)], cfg.max_tokens, in_prompt)
         image_masks = np.ones(C, dtype=bool)
         if i == 1 and C > 1:
             image_masks[-1] = False  # a missing camera must be masked out, not averaged in

@@ -76,8 +76,10 @@ class Policy:
         self.state_stats = NormStats.from_dict(manifest.data["norm_stats"]["state"])
         self.action_stats = NormStats.from_dict(manifest.data["norm_stats"]["actions"])
         self.delta_mask = np.asarray(manifest.data["delta_mask"], dtype=bool)
-        if manifest.data["tokenizer"].get("type") != tokenizer.SPEC["type"]:
-            raise BundleError(f"{manifest.root}: tokenizer {manifest.data['tokenizer']} is not this runtime's {tokenizer.SPEC}")
+        try:
+            self.tokenizer = tokenizer.Tokenizer.from_spec(manifest.data["tokenizer"])
+        except ObservationError as err:
+            raise BundleError(f"{manifest.root}: {err}") from None
         self.providers = resolve_providers(providers)
         opts = session_options(threads)
         self.prefix = self._session(manifest.graphs["prefix"], opts)
@@ -102,7 +104,7 @@ class Policy:
         m = self.manifest
         image_tensor, image_masks = preprocess.images_to_tensor(images, m.camera_names, m.image_size)
         normalized_state = self.state_stats.normalize(state, self.norm_mode)
-        tokens, token_mask = tokenizer.tokenize(prompt, m.max_tokens, normalized_state if self.state_mode == "tokens" else None)
+        tokens, token_mask = self.tokenizer.tokenize(prompt, m.max_tokens, normalized_state if self.state_mode == "tokens" else None)
         feed = {"images": image_tensor, "image_masks": image_masks, "tokens": tokens, "token_mask": token_mask}
         if self.state_mode == "linear":
             feed["state"] = normalized_state

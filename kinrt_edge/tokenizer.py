@@ -1,17 +1,24 @@
 """Prompt tokenizer shared by training and the edge runtime (numpy only).
 
-Byte-level text plus 256 state-bin tokens, so no vocabulary file has to be
-downloaded and any prompt can be encoded. pi0.5 writes the discretized state
-into the prompt; with ``state_mode="tokens"`` we do the same, as dedicated
-bin tokens instead of decimal digits:
+Word-level with a byte fallback, plus 256 state-bin tokens. The vocabulary is a word list
+carried by the checkpoint and the bundle manifest, so nothing is downloaded and a word
+outside it still encodes (as its UTF-8 bytes). Token ids:
 
-    BOS "Task: {task}, State: " <s_0> ... <s_13> ";\\nAction: "
+    0 PAD, 1 BOS, 2 EOS | 3..258 bytes | 259..514 state bins | 515.. words
 
-With ``state_mode="linear"`` the state tokens are left out and the state
-enters the prefix as one projected token instead (the model config decides).
+pi0.5 writes the discretized state into the prompt; with ``state_mode="tokens"`` we do the
+same, as dedicated bin tokens instead of decimal digits:
+
+    BOS task : <task words> , state : <s_0> ... <s_13> ; action :
+
+With ``state_mode="linear"`` the state tokens are left out and the state enters the prefix
+as one projected token instead (the model config decides).
 """
 
 from __future__ import annotations
+
+import re
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,9 +28,18 @@ PAD, BOS, EOS = 0, 1, 2
 BYTE_OFFSET = 3
 STATE_BINS = 256
 STATE_OFFSET = BYTE_OFFSET + 256
-VOCAB_SIZE = STATE_OFFSET + STATE_BINS  # 515
+WORD_OFFSET = STATE_OFFSET + STATE_BINS  # 515
+TYPE = "words+bytes+state-bins"
 
-SPEC = {"type": "bytes+state-bins", "vocab_size": VOCAB_SIZE, "state_bins": STATE_BINS, "version": 1}
+# Template words, the DIYRobot tasks' vocabulary and common manipulation words.
+BASE_WORDS: tuple[str, ...] = tuple(dict.fromkeys("""
+task state action : , ; . the a an and it to of with on in into onto from up down over off out
+left right both arm arms hand gripper grippers pick place put move push pull press rotate turn lift lower
+open close hold hand handover give take grasp release drop slide insert stack flip
+pen box book screwdriver bottle button region green red blue yellow table cup block
+""".split()))
+
+_WORD = re.compile(r"[a-z0-9]+|[^\sa-z0-9]")
 
 
 def discretize_state(normalized_state: np.ndarray) -> np.ndarray:
@@ -33,25 +49,47 @@ def discretize_state(normalized_state: np.ndarray) -> np.ndarray:
     return (np.digitize(clipped, edges) - 1).astype(np.int64)
 
 
-def _bytes(text: str) -> list[int]:
-    return [BYTE_OFFSET + b for b in text.encode("utf-8")]
+@dataclass(frozen=True)
+class Tokenizer:
+    words: tuple[str, ...] = BASE_WORDS
+
+    @property
+    def vocab_size(self) -> int:
+        return WORD_OFFSET + len(self.words)
+
+    def spec(self) -> dict:
+        return {"type": TYPE, "version": 2, "words": list(self.words), "vocab_size": self.vocab_size, "state_bins": STATE_BINS}
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> "Tokenizer":
+        if not isinstance(spec, dict) or spec.get("type") != TYPE or not isinstance(spec.get("words"), list):
+            raise ObservationError(f"unknown tokenizer {spec!r}; this kinrt-edge has {TYPE!r}")
+        return cls(tuple(spec["words"]))
+
+    def encode_text(self, text: str) -> list[int]:
+        index = {w: WORD_OFFSET + i for i, w in enumerate(self.words)}
+        ids: list[int] = []
+        for piece in _WORD.findall(text.lower().replace("_", " ")):
+            ids += [index[piece]] if piece in index else [BYTE_OFFSET + b for b in piece.encode("utf-8")]
+        return ids
+
+    def tokenize(self, task: str, max_tokens: int, normalized_state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Encode a prompt -> (tokens (max_tokens,) int64, mask (max_tokens,) bool); padding at the end."""
+        if normalized_state is None:
+            ids = [BOS, *self.encode_text(f"task: {task}; action:")]
+        else:
+            state_ids = (STATE_OFFSET + discretize_state(normalized_state)).tolist()
+            ids = [BOS, *self.encode_text(f"task: {task}, state:"), *state_ids, *self.encode_text("; action:")]
+        if len(ids) > max_tokens:
+            raise ObservationError(
+                f"prompt {task!r} needs {len(ids)} tokens but the model takes at most {max_tokens}; "
+                "shorten the prompt or train/export with a larger max_tokens"
+            )
+        tokens = np.full(max_tokens, PAD, dtype=np.int64)
+        tokens[: len(ids)] = ids
+        mask = np.zeros(max_tokens, dtype=bool)
+        mask[: len(ids)] = True
+        return tokens, mask
 
 
-def tokenize(task: str, max_tokens: int, normalized_state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Encode a prompt -> (tokens (max_tokens,) int64, mask (max_tokens,) bool); padding at the end."""
-    task = task.strip().replace("_", " ").lower()
-    if normalized_state is None:
-        ids = [BOS, *_bytes(f"Task: {task};\nAction: ")]
-    else:
-        state_ids = (STATE_OFFSET + discretize_state(normalized_state)).tolist()
-        ids = [BOS, *_bytes(f"Task: {task}, State: "), *state_ids, *_bytes(";\nAction: ")]
-    if len(ids) > max_tokens:
-        raise ObservationError(
-            f"prompt {task!r} needs {len(ids)} tokens but the model takes at most {max_tokens}; "
-            "shorten the prompt or train/export with a larger max_tokens"
-        )
-    tokens = np.full(max_tokens, PAD, dtype=np.int64)
-    tokens[: len(ids)] = ids
-    mask = np.zeros(max_tokens, dtype=bool)
-    mask[: len(ids)] = True
-    return tokens, mask
+DEFAULT = Tokenizer()

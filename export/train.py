@@ -1,0 +1,221 @@
+"""`kinrt-edge train DATA --labels labels.npz --preset demo -o ckpt.pt`: small-scale KinRT training on CPU.
+
+The paper's recipe at a size this machine allows:
+  * flow matching, t ~ Beta(1.5, 1) * 0.999 + 0.001, target noise - a;
+  * supervised router: cross-entropy against the kinematic archetype labels, coefficient 0.05, on a
+    stop-gradient of the pooled prefix; exploration noise on the logits and a softmax temperature;
+  * alpha-balanced sampling with replacement (alpha = 0.5: weight n_y^-alpha);
+  * baselines with the same budget: ``dense`` (no routed experts) and ``implicit`` (router trained only
+    through the action loss, straight-through top-1).
+
+Everything the model sees is precomputed once: frames are stored at the model's resolution by
+`collect`, prompts are tokenized per frame, chunks normalized. Training is deterministic for a
+seed (one thread pool size) and resumable from `<output>.state` (optimizer, sampler and RNG state).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from export.checkpoint import Checkpoint, save_checkpoint
+from export.config import preset
+from export.model import KinRTPolicy, init_weights
+from export.sampling import BalancedSampler
+from kinrt_edge import joints, tokenizer
+from kinrt_edge.dataset import DemoDataset, action_chunks
+from kinrt_edge.errors import KinRTError
+from kinrt_edge.normalize import NormStats
+
+ROUTINGS = ("kinrt", "implicit", "dense")
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "demo"
+    routing: str = "kinrt"            # kinrt (supervised router) | implicit | dense
+    steps: int = 3000
+    batch_size: int = 32
+    lr: float = 3e-4
+    warmup: int = 100
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    router_loss_coef: float = 0.05    # the paper's coefficient
+    alpha: float = 0.5                # balanced sampling (0 = empirical, 1 = uniform over archetypes)
+    router_noise_std: float = 1.0     # exploration noise on the router logits, training only
+    router_temperature: float = 1.0
+    seed: int = 0
+    save_every: int = 500
+
+
+@dataclass
+class TrainingData:
+    """The whole dataset in memory, ready to batch: uint8 frames, tokens, normalized chunks, labels."""
+
+    images: np.ndarray  # (N, C, S, S, 3) uint8
+    tokens: np.ndarray  # (N, L) int64
+    token_mask: np.ndarray  # (N, L) bool
+    chunks: np.ndarray  # (N, H, D) float32 normalized (delta arms, absolute grippers)
+    labels: np.ndarray  # (N,) int64 archetype ids
+    task_index: np.ndarray  # (N,)
+    state_stats: NormStats
+    action_stats: NormStats
+
+
+def delta_chunks(chunks: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """(N, H, D) absolute targets -> arm joints relative to the state at the frame, grippers absolute."""
+    out = chunks.copy()
+    mask = np.asarray(joints.DELTA_MASK)
+    out[:, :, mask] -= state[:, None, mask]
+    return out
+
+
+def load_training_data(data_dir: Path, labels_path: Path | None, cfg, horizon: int) -> TrainingData:
+    from export.clustering import load_labels
+
+    dataset = DemoDataset(data_dir)
+    if dataset.meta.image_size != cfg.image_size:
+        raise KinRTError(f"{data_dir} was recorded at {dataset.meta.image_size} px but preset needs {cfg.image_size} px; "
+                         f"re-collect with --image-size {cfg.image_size}")
+    images, states, chunks, prompts = [], [], [], []
+    for _, ep in dataset.iter_episodes():
+        images.append(np.stack([ep.images[c] for c in cfg.camera_names], 1))  # (T, C, S, S, 3)
+        states.append(ep.state)
+        chunks.append(action_chunks(ep.actions, horizon)[0])
+        prompts += [ep.prompt] * ep.num_frames
+    state = np.concatenate(states).astype(np.float32)
+    chunk = np.concatenate(chunks).astype(np.float32)
+    if cfg.action_mode == "delta":
+        chunk = delta_chunks(chunk, state)
+    state_stats = NormStats.from_data(state)
+    action_stats = NormStats.from_data(chunk.reshape(-1, chunk.shape[-1]))
+    norm_state = state_stats.normalize(state, cfg.norm_mode)
+    toks = [tokenizer.DEFAULT.tokenize(p, cfg.max_tokens, s if cfg.state_mode == "tokens" else None) for p, s in zip(prompts, norm_state)]
+    table = dataset.frame_table()
+    if labels_path is not None:
+        labels = load_labels(labels_path)
+        labels.check_matches(dataset)
+        label_ids = labels.labels.astype(np.int64)
+    else:
+        label_ids = np.zeros(len(dataset), dtype=np.int64)
+    return TrainingData(
+        images=np.concatenate(images),
+        tokens=np.stack([t for t, _ in toks]),
+        token_mask=np.stack([m for _, m in toks]),
+        chunks=action_stats.normalize(chunk, cfg.norm_mode),
+        labels=label_ids,
+        task_index=table["task_index"],
+        state_stats=state_stats,
+        action_stats=action_stats,
+    )
+
+
+def make_batch(data: TrainingData, idx: np.ndarray) -> tuple[dict, torch.Tensor]:
+    images = torch.from_numpy(data.images[idx]).permute(0, 1, 4, 2, 3).float() * (2.0 / 255.0) - 1.0  # (B, C, 3, S, S)
+    obs = dict(
+        images=images,
+        image_masks=torch.ones(images.shape[:2], dtype=torch.bool),
+        tokens=torch.from_numpy(data.tokens[idx]),
+        token_mask=torch.from_numpy(data.token_mask[idx]),
+    )
+    return obs, torch.from_numpy(data.chunks[idx])
+
+
+def lr_at(step: int, tc: TrainConfig) -> float:
+    if step < tc.warmup:
+        return tc.lr * (step + 1) / tc.warmup
+    progress = (step - tc.warmup) / max(1, tc.steps - tc.warmup)
+    return tc.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
+
+
+def training_step(model: KinRTPolicy, obs: dict, actions: torch.Tensor, labels: torch.Tensor, tc: TrainConfig, gen: torch.Generator):
+    """One loss evaluation. Returns (total, action loss, router loss, router accuracy)."""
+    B = actions.shape[0]
+    t = torch.distributions.Beta(1.5, 1.0).sample((B,)) * 0.999 + 0.001
+    noise = torch.randn(actions.shape, generator=gen)
+    routed = model.router is not None
+    router_noise = torch.randn((B, model.cfg.num_experts), generator=gen) * tc.router_noise_std if routed else None
+    action_loss, routing = model.loss(obs, actions, noise, t, router_noise=router_noise, implicit_routing=tc.routing == "implicit")
+    router_loss = torch.zeros(())
+    accuracy = float("nan")
+    if routed:
+        logits = routing[0]
+        accuracy = float((logits.argmax(-1) == labels).float().mean())
+        if tc.routing == "kinrt":
+            router_loss = F.cross_entropy(logits / model.cfg.router_temperature, labels)
+    return action_loss + tc.router_loss_coef * router_loss, action_loss, router_loss, accuracy
+
+
+def _save_state(path: Path, payload: dict) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def train(data_dir: Path, labels_path: Path | None, output: Path, tc: TrainConfig, resume: bool = False, progress=None) -> Checkpoint:
+    if tc.routing not in ROUTINGS:
+        raise KinRTError(f"--routing must be one of {ROUTINGS}, got {tc.routing!r}")
+    if tc.routing == "kinrt" and labels_path is None:
+        raise KinRTError("KinRT routing needs --labels labels.npz from `kinrt-edge cluster`")
+    torch.manual_seed(tc.seed)
+    overrides = dict(router_noise_std=tc.router_noise_std, router_temperature=tc.router_temperature)
+    if tc.routing == "dense":
+        overrides["num_experts"] = 0
+    cfg = preset(tc.preset, **overrides)
+    data = load_training_data(data_dir, labels_path, cfg, cfg.horizon)
+    model = KinRTPolicy(cfg)
+    init_weights(model, tc.seed)
+    model.train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    # Balanced by archetype for KinRT; the baselines see the data as it is.
+    sampler = BalancedSampler(data.labels, alpha=tc.alpha if tc.routing == "kinrt" else 0.0, seed=tc.seed)
+    gen = torch.Generator().manual_seed(tc.seed)
+    state_path = output.with_name(output.name + ".state")
+    start, history = 0, []
+    if resume and state_path.is_file():
+        state = torch.load(state_path, weights_only=True)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        sampler.load_state_dict(state["sampler"])
+        gen.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        start, history = state["step"], state["history"]
+
+    def checkpoint(step: int) -> Checkpoint:
+        model.eval()
+        extra = {"train": asdict(tc), "step": step, "history": history[-50:], "num_frames": int(len(data.labels))}
+        ckpt = Checkpoint(model=model, state_stats=data.state_stats, action_stats=data.action_stats, extra=extra)
+        save_checkpoint(ckpt, output)
+        _save_state(state_path, {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "sampler": sampler.state_dict(),
+                                 "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "step": step, "history": history})
+        model.train()
+        return ckpt
+
+    t0 = time.perf_counter()
+    for step in range(start, tc.steps):
+        idx = sampler.draw(tc.batch_size)
+        obs, actions = make_batch(data, idx)
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(step, tc)
+        loss, action_loss, router_loss, accuracy = training_step(model, obs, actions, torch.from_numpy(data.labels[idx]), tc, gen)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        optimizer.step()
+        record = {"step": step + 1, "loss": float(loss), "action_loss": float(action_loss), "router_loss": float(router_loss),
+                  "router_acc": accuracy, "seconds": time.perf_counter() - t0}
+        history.append(record)
+        if progress:
+            progress(record)
+        if (step + 1) % tc.save_every == 0:
+            checkpoint(step + 1)
+    return checkpoint(tc.steps)
