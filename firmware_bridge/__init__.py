@@ -7,25 +7,29 @@ request/response cycles, limits, shutdown), ``watchdog`` (when to stop), and
 ``--robot virtual``).
 """
 
-from firmware_bridge.bus import CommandResult, JointState, MotorBus, ShutdownReport
-from firmware_bridge.errors import BridgeError, MotorSetupError, MotorSilentError, MotorTableError, ProtocolError, SafeStateError
-from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.virtual_firmware import VirtualFirmware
-from firmware_bridge.watchdog import Trip, TripKind
+import importlib
 
-__all__ = [
-    "BridgeError",
-    "CommandResult",
-    "JointState",
-    "MotorBus",
-    "MotorSetupError",
-    "MotorSilentError",
-    "MotorTable",
-    "MotorTableError",
-    "ProtocolError",
-    "SafeStateError",
-    "ShutdownReport",
-    "Trip",
-    "TripKind",
-    "VirtualFirmware",
-]
+# Public names, imported on first use so that ``firmware_bridge.errors`` stays light (no python-can, no numpy).
+_EXPORTS = {
+    "BridgeError": "errors",
+    "MotorSetupError": "errors",
+    "MotorSilentError": "errors",
+    "MotorTableError": "errors",
+    "ProtocolError": "errors",
+    "SafeStateError": "errors",
+    "CommandResult": "bus",
+    "JointState": "bus",
+    "MotorBus": "bus",
+    "ShutdownReport": "bus",
+    "MotorTable": "motor_table",
+    "Trip": "watchdog",
+    "TripKind": "watchdog",
+    "VirtualFirmware": "virtual_firmware",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'firmware_bridge' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"firmware_bridge.{_EXPORTS[name]}"), name)

@@ -17,6 +17,7 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
+from firmware_bridge.errors import BridgeError
 from kinrt_edge.errors import KinRTError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="kinrt-edge: export, verify, run and benchmark KinRT policies on the DIYRobot.")
@@ -24,13 +25,13 @@ console = Console(stderr=True, soft_wrap=True)  # one error = one line, never wr
 
 
 def clear_errors(fn):
-    """Print a KinRTError as one line and exit 1 instead of a traceback."""
+    """Print a KinRTError (or the CAN bridge's BridgeError) as one line and exit 1 instead of a traceback."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except KinRTError as err:
+        except (KinRTError, BridgeError) as err:
             console.print(f"[bold red]error:[/] {err}")
             raise typer.Exit(1) from None
 
