@@ -211,7 +211,7 @@ def train(data_dir: Path, labels_path: Path | None, output: Path, tc: TrainConfi
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
         optimizer.step()
-        record = {"step": step + 1, "loss": float(loss), "action_loss": float(action_loss), "router_loss": float(router_loss),
+        record = {"step": step + 1, "loss": loss.item(), "action_loss": action_loss.item(), "router_loss": router_loss.item(),
                   "router_acc": accuracy, "seconds": time.perf_counter() - t0}
         history.append(record)
         if progress:

@@ -12,7 +12,6 @@ import functools
 import sys
 from pathlib import Path
 from typing import Optional
-from pathlib import Path
 
 import typer
 from rich.console import Console
@@ -189,6 +188,74 @@ def check(
     Console().print(table)
     probs = " ".join(f"{p:.3f}" for p in out.router_probs)
     Console().print(f"expert {out.expert} (router probs {probs}); actions {out.actions.shape}, finite: {bool(np.isfinite(out.actions).all())}")
+
+
+@app.command("train")
+@clear_errors
+def train_cmd(
+    data: Path = typer.Argument(..., help="Dataset folder written by `kinrt-edge collect`."),
+    labels: Optional[Path] = typer.Option(None, help="labels.npz from `kinrt-edge cluster` (needed by --routing kinrt)."),
+    preset: str = typer.Option("demo", help="Model preset."),
+    output: Path = typer.Option(Path("ckpt.pt"), "-o", "--output", help="Checkpoint to write (plus <output>.state to resume)."),
+    routing: str = typer.Option("kinrt", help="kinrt (supervised router), implicit (action loss only) or dense (no experts)."),
+    steps: int = typer.Option(3000, min=1, help="Optimizer steps."),
+    batch_size: int = typer.Option(32, min=1),
+    lr: float = typer.Option(3e-4),
+    alpha: float = typer.Option(0.5, help="Balanced sampling coefficient (kinrt routing only)."),
+    router_loss_coef: float = typer.Option(0.05, help="Weight of the supervised router cross-entropy."),
+    router_noise: float = typer.Option(1.0, help="Std of the exploration noise on router logits (training only)."),
+    temperature: float = typer.Option(1.0, help="Router softmax temperature."),
+    seed: int = typer.Option(0),
+    threads: Optional[int] = typer.Option(None, help="torch threads (default: all cores)."),
+    resume: bool = typer.Option(False, help="Continue from <output>.state if it exists."),
+):
+    """Train a KinRT policy (flow matching + supervised router + balanced sampling) on CPU."""
+    import torch
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from export.train import TrainConfig, train
+
+    if threads:
+        torch.set_num_threads(threads)
+    tc = TrainConfig(preset=preset, routing=routing, steps=steps, batch_size=batch_size, lr=lr, alpha=alpha,
+                     router_loss_coef=router_loss_coef, router_noise_std=router_noise, router_temperature=temperature, seed=seed)
+    with Progress(TextColumn("[bold]train"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TextColumn("{task.fields[info]}"), TimeRemainingColumn(), console=console) as bar:
+        job = bar.add_task("train", total=steps, info="loading data")
+
+        def show(r):
+            acc = "" if r["router_acc"] != r["router_acc"] else f" router acc {r['router_acc']:.2f}"
+            bar.update(job, completed=r["step"], info=f"loss {r['loss']:.3f} (action {r['action_loss']:.3f}, router {r['router_loss']:.3f}){acc}")
+
+        ckpt = train(data, labels, output, tc, resume=resume, progress=show)
+    console.print(f"wrote {output} ({ckpt.extra['step']} steps, {routing} routing)")
+
+
+@app.command("run")
+@clear_errors
+def run(
+    sim: bool = typer.Option(False, "--sim", help="Run on the simulated DIYRobot (MuJoCo, headless)."),
+    bundle: Optional[Path] = typer.Option(None, help="Policy bundle (default: the embedded one)."),
+    task: str = typer.Option("all", help="handover_pen, pick_box, rotate_screwdriver, pull_bottle, press_button, or all."),
+    episodes: int = typer.Option(1, min=1, help="Episodes per task; seeds seed, seed+1, ..."),
+    seed: int = typer.Option(0, help="First episode seed (scene randomization and policy noise)."),
+    max_steps: Optional[int] = typer.Option(None, min=1, help="Control steps per episode (default: the task's budget)."),
+    record: Optional[Path] = typer.Option(None, help="Write a video (.mp4) of the camera views side by side."),
+    control_hz: Optional[float] = typer.Option(None, help="Control rate; must match the bundle's (default: the bundle's)."),
+    out: Path = typer.Option(Path("runs"), help="Folder for the episode summary JSON files."),
+    actions_per_chunk: int = typer.Option(25, min=1, help="Actions executed from each chunk before switching."),
+    threads: Optional[int] = typer.Option(None, help="ONNX Runtime intra-op threads (default: all cores)."),
+    realtime: bool = typer.Option(True, "--realtime/--fast", help="Sim: pace ticks like the robot, or run flat out."),
+):
+    """Run a policy in closed loop: cameras -> runtime -> safety -> actuators, chunk after chunk."""
+    if not sim:
+        raise KinRTError("say where to run: --sim for the simulated DIYRobot")
+    from kinrt_edge.sim.run import SimRunOptions, resolve_tasks, run_sim
+
+    options = SimRunOptions(tasks=resolve_tasks(task), episodes=episodes, seed=seed, max_steps=max_steps,
+                            control_hz=control_hz, actions_per_chunk=actions_per_chunk, realtime=realtime,
+                            threads=threads, record=record, out_dir=out)
+    run_sim(bundle, options, console)
 
 
 def main() -> None:  # python -m kinrt_edge.cli

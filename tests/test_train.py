@@ -1,0 +1,108 @@
+"""Training: the loss terms are wired, a step learns, runs are deterministic and resumable."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from export.checkpoint import load_checkpoint, random_checkpoint
+from export.clustering import cluster_dataset, save_labels
+from export.train import TrainConfig, make_batch, train, training_step, load_training_data
+from kinrt_edge.dataset import DatasetMeta, DemoDataset, DemoWriter, Episode
+from kinrt_edge.joints import CAMERA_NAMES
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """Six short synthetic episodes (two motion types) at the tiny preset's 32 px."""
+    root = tmp_path_factory.mktemp("demos")
+    writer = DemoWriter(root, DatasetMeta(control_hz=20.0, image_size=32))
+    rng = np.random.default_rng(0)
+    for e in range(6):
+        T = 40
+        ramp = np.linspace(0, 1, T)[:, None]
+        direction = np.zeros(14, np.float32)
+        direction[[0, 1] if e % 2 else [7, 8]] = 0.8
+        actions = (ramp * direction + rng.normal(0, 0.01, (T, 14))).astype(np.float32)
+        state = np.concatenate([actions[:1], actions[:-1]])
+        images = {c: rng.integers(0, 256, (T, 32, 32, 3), dtype=np.uint8) for c in CAMERA_NAMES}
+        writer.add(Episode(images=images, state=state, actions=actions, task="pick_box" if e % 2 else "press_button",
+                           prompt="pick up the box" if e % 2 else "press the button", seed=e, success=True))
+    labels, _ = cluster_dataset(DemoDataset(root), k=4, seed=0)
+    save_labels(root / "labels.npz", labels)
+    return root
+
+
+def test_one_step_decreases_the_loss_on_a_fixed_batch(dataset):
+    ckpt = random_checkpoint("tiny", seed=0)
+    model = ckpt.model.train()
+    data = load_training_data(dataset, dataset / "labels.npz", model.cfg, model.cfg.horizon)
+    obs, actions = make_batch(data, np.arange(16))
+    labels = torch.from_numpy(data.labels[:16])
+    tc = TrainConfig(router_noise_std=0.0)
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.05)
+
+    def loss_on_fixed_batch():
+        return training_step(model, obs, actions, labels, tc, torch.Generator().manual_seed(0))[0]
+
+    before = loss_on_fixed_batch()
+    optimizer.zero_grad()
+    before.backward()
+    optimizer.step()
+    after = loss_on_fixed_batch()
+    assert after.item() < before.item()
+
+
+def test_router_loss_reaches_only_the_router_and_scales_with_its_coefficient(dataset):
+    model = random_checkpoint("tiny", seed=0).model.train()
+    data = load_training_data(dataset, dataset / "labels.npz", model.cfg, model.cfg.horizon)
+    obs, actions = make_batch(data, np.arange(8))
+    labels = torch.from_numpy(data.labels[:8])
+
+    def grads(coef):
+        model.zero_grad()
+        total, action_loss, router_loss, _ = training_step(model, obs, actions, labels, TrainConfig(router_loss_coef=coef, router_noise_std=0.0),
+                                                           torch.Generator().manual_seed(0))
+        (total - action_loss).backward()  # the router term alone
+        return router_loss.item(), {n: None if p.grad is None else p.grad.clone() for n, p in model.named_parameters()}
+
+    r1, g1 = grads(0.05)
+    r2, g2 = grads(0.10)
+    assert r1 > 0 and r1 == pytest.approx(r2)
+    router = [n for n in g1 if n.startswith("router.")]
+    assert router and all(g1[n] is not None and g1[n].abs().sum() > 0 for n in router)
+    torch.testing.assert_close(g2[router[0]], 2 * g1[router[0]])
+    # Stop-gradient: the supervised router loss must not shape the prefix (KinRT's pooled input is detached).
+    assert all(g1[n] is None or g1[n].abs().sum() == 0 for n in g1 if n.startswith("prefix_layers."))
+
+
+def test_implicit_routing_trains_the_router_through_the_action_loss(dataset):
+    model = random_checkpoint("tiny", seed=0).model.train()
+    data = load_training_data(dataset, None, model.cfg, model.cfg.horizon)
+    obs, actions = make_batch(data, np.arange(8))
+    _, action_loss, router_loss, _ = training_step(model, obs, actions, torch.zeros(8, dtype=torch.long),
+                                                   TrainConfig(routing="implicit"), torch.Generator().manual_seed(0))
+    action_loss.backward()
+    assert router_loss.item() == 0.0
+    assert model.router.net[0].weight.grad.abs().sum() > 0
+
+
+def test_train_is_deterministic_and_resumable(dataset, tmp_path):
+    tc = TrainConfig(preset="tiny", steps=4, batch_size=4, save_every=2, warmup=2)
+    a = train(dataset, dataset / "labels.npz", tmp_path / "a.pt", tc)
+    b = train(dataset, dataset / "labels.npz", tmp_path / "b.pt", tc)
+    for (n, x), (_, y) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
+        assert torch.equal(x, y), n
+    # Stop after 2 steps, resume to 4: the same weights as the uninterrupted run.
+    train(dataset, dataset / "labels.npz", tmp_path / "c.pt", TrainConfig(**{**tc.__dict__, "steps": 2}))
+    c = train(dataset, dataset / "labels.npz", tmp_path / "c.pt", tc, resume=True)
+    for (n, x), (_, y) in zip(a.model.state_dict().items(), c.model.state_dict().items()):
+        assert torch.allclose(x, y, atol=1e-6), n
+    loaded = load_checkpoint(tmp_path / "a.pt")
+    assert loaded.extra["step"] == 4 and loaded.config.num_experts == 4
+
+
+def test_dense_baseline_has_no_router(dataset, tmp_path):
+    ckpt = train(dataset, None, tmp_path / "d.pt", TrainConfig(preset="tiny", routing="dense", steps=1, batch_size=2))
+    assert ckpt.model.router is None and ckpt.config.num_experts == 0
