@@ -1,0 +1,309 @@
+"""The chunk executor: observation -> policy -> safety -> one target per control tick. Shared by
+``kinrt-edge run --sim`` and ``run --robot``.
+
+Timing, with A = ``actions_per_chunk`` and L = ``lead_steps``::
+
+    tick:        ... A-L ........ A | 0 ... A-L ........ A | 0 ...
+    current chunk   observe ->  switch  (new chunk from its index L)
+                    \\__ the next chunk is computed here, in a background thread __/
+
+The next chunk **is computed while the current one executes**: L ticks
+before the current chunk's A-th action, the executor reads the robot's state
+and cameras and hands them to a worker thread, which runs the policy and the
+safety check. The new chunk's first L actions belong to ticks that have gone
+by when it arrives, so execution resumes from its index L (latency
+compensation: no jump back in time at the boundary). The safety check runs
+against the command that will really precede the new chunk (the current
+chunk's action A-1 and the speed into it), so the boundary is checked for
+position, velocity and acceleration like any other step.
+
+If the policy is late (``realtime``, inference longer than L ticks), the
+robot goes on with the current chunk's remaining actions (H > A + L leaves
+some); the new chunk is then re-checked from the actual last command and
+joined at the matching index. If the current chunk runs out, the last target
+is held (``starved_steps``). Without ``realtime`` (the simulator running as
+fast as it can), the executor waits for the worker at the switch instead, so
+results do not depend on the machine's speed; with ``lead_steps=0`` that is
+plain synchronous execution.
+
+A robot is anything with the :class:`Robot` methods (the simulator, the CAN
+bridge). Every target the executor sends has been through the safety layer.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from kinrt_edge.errors import RobotMismatchError
+from kinrt_edge.safety import SafetyLayer, SafetyResult
+
+
+class Robot(Protocol):
+    """What the executor drives. Units: rad for arm joints, m of finger travel for grippers."""
+
+    joint_names: tuple[str, ...]  # must equal the policy's, in order
+    camera_names: tuple[str, ...]  # cameras this robot has
+
+    def read_state(self) -> np.ndarray:
+        """Measured joint positions (14,), in ``joint_names`` order."""
+
+    def read_images(self) -> dict[str, np.ndarray]:
+        """Latest frame of each camera: name -> uint8 (S, S, 3) at the policy's image size."""
+
+    def send_targets(self, targets: np.ndarray) -> None:
+        """Command absolute joint targets (14,) for the coming control period; must not block for long."""
+
+
+class PolicyLike(Protocol):
+    manifest: Any  # .joint_names .camera_names .horizon .action_dim .control_hz .image_size
+
+    def infer(self, images: dict[str, np.ndarray], prompt: str, state: np.ndarray, seed: int | None = None) -> Any:
+        """-> object with .actions (H, D) absolute targets, .expert, .router_probs, .timings_ms"""
+
+
+def check_policy_fits(manifest, robot: Robot, control_hz: float, actions_per_chunk: int, lead_steps: int) -> None:
+    """Refuse a bundle that does not fit the robot or the loop, naming what differs and what to do."""
+    names, robot_names = tuple(manifest.joint_names), tuple(robot.joint_names)
+    if names != robot_names:
+        if len(names) != len(robot_names):
+            what = f"{len(names)} joints, the robot has {len(robot_names)}"
+        elif set(names) == set(robot_names):
+            what = "the same joints in a different order"
+        else:
+            what = f"joints {sorted(set(names) - set(robot_names))} the robot does not have"
+        raise RobotMismatchError(f"the bundle's policy drives {what} (bundle: {list(names)}, robot: "
+                                 f"{list(robot_names)}); export it for this robot's joint order (kinrt_edge/joints.py)")
+    if manifest.action_dim != len(robot_names):
+        raise RobotMismatchError(f"the bundle's action dimension is {manifest.action_dim} but the robot has "
+                                 f"{len(robot_names)} joints; re-export with action_dim={len(robot_names)}")
+    if abs(float(manifest.control_hz) - control_hz) > 1e-6:
+        raise RobotMismatchError(f"the policy was trained for {manifest.control_hz:g} Hz control but the loop "
+                                 f"runs at {control_hz:g} Hz; use --control-hz {manifest.control_hz:g}")
+    if not 0 <= lead_steps < actions_per_chunk or actions_per_chunk + lead_steps > manifest.horizon:
+        raise RobotMismatchError(f"{actions_per_chunk} actions per chunk with {lead_steps} lead steps do not fit "
+                                 f"the policy's horizon of {manifest.horizon}: need 0 <= lead < actions per chunk "
+                                 f"and actions + lead <= horizon (at most {manifest.horizon - lead_steps} actions)")
+    missing = [c for c in manifest.camera_names if c not in robot.camera_names]
+    if missing:
+        raise RobotMismatchError(f"the policy needs cameras {missing} the robot does not have "
+                                 f"(robot cameras: {list(robot.camera_names)})")
+
+
+def percentiles(values, qs=(50, 95)) -> dict[str, float] | None:
+    if len(values) == 0:
+        return None
+    return {f"p{q}": float(np.percentile(values, q)) for q in qs}
+
+
+@dataclass
+class EpisodeStats:
+    """What one episode did; :meth:`summary` is the JSON-ready view."""
+
+    control_hz: float
+    realtime: bool
+    steps: int = 0
+    chunks: int = 0
+    rejected_chunks: int = 0
+    late_switches: int = 0  # chunk switches that waited past their tick
+    late_steps: int = 0  # ticks run on the previous chunk's tail while the policy was late
+    starved_steps: int = 0  # ticks that held the last target: no action left at all
+    interventions: Counter = field(default_factory=Counter)
+    experts: Counter = field(default_factory=Counter)
+    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    send_times: list[float] = field(default_factory=list)
+    boundary_raw: tuple[float, str] = (0.0, "")  # largest policy-requested jump at a chunk boundary, joint
+    boundary_sent: tuple[float, str] = (0.0, "")  # the same after the safety layer
+
+    def add_timing(self, stage: str, ms: float) -> None:
+        self.stage_ms.setdefault(stage, []).append(float(ms))
+
+    def jitter_ms(self) -> np.ndarray:
+        periods = np.diff(self.send_times) * 1e3
+        return np.abs(periods - 1e3 / self.control_hz)
+
+    def summary(self) -> dict:
+        jitter = self.jitter_ms()
+        return {
+            "steps": self.steps,
+            "chunks": self.chunks,
+            "rejected_chunks": self.rejected_chunks,
+            "late_switches": self.late_switches,
+            "late_steps": self.late_steps,
+            "starved_steps": self.starved_steps,
+            "interventions": dict(sorted(self.interventions.items())),
+            "experts": {str(k): v for k, v in sorted(self.experts.items())},
+            "latency_ms": {stage: percentiles(v) for stage, v in self.stage_ms.items()},
+            "boundary_jump": {"requested_max": self.boundary_raw[0], "requested_joint": self.boundary_raw[1],
+                              "sent_max": self.boundary_sent[0], "sent_joint": self.boundary_sent[1]},
+            "control_period": {
+                "nominal_ms": 1e3 / self.control_hz,
+                "paced": self.realtime,  # without pacing the periods measure compute speed, not jitter
+                "jitter_ms": percentiles(jitter, (50, 99)) if self.realtime else None,
+                "max_jitter_ms": float(jitter.max()) if self.realtime and len(jitter) else None,
+            },
+        }
+
+
+@dataclass
+class _Plan:
+    """A chunk in flight or in use: the policy's raw actions and the safe ones from ``offset`` on."""
+
+    raw: np.ndarray  # (H, 14) as the policy returned it
+    offset: int  # raw index of safe[0]
+    safe: SafetyResult
+    expert: int
+    timings_ms: dict[str, float]  # policy stages + "infer" (wall) + "safety"
+
+
+class ChunkExecutor:
+    """Runs episodes of one policy on one robot; checks at construction that the two fit.
+
+    ``realtime``: pace ticks with the wall clock (always, on hardware). While it
+    runs, Python's thread switch interval is lowered to 1 ms so the control
+    thread wakes on time while the worker runs Python code (the safety layer).
+    """
+
+    def __init__(self, policy: PolicyLike, robot: Robot, safety: SafetyLayer, *, control_hz: float,
+                 actions_per_chunk: int = 25, lead_steps: int = 2, realtime: bool = True):
+        check_policy_fits(policy.manifest, robot, control_hz, actions_per_chunk, lead_steps)
+        if abs(safety.dt * control_hz - 1.0) > 1e-9:
+            raise RobotMismatchError(f"the safety layer checks steps of {safety.dt:g} s but the loop runs at "
+                                     f"{control_hz:g} Hz; build SafetyLayer(control_hz={control_hz:g})")
+        self.policy, self.robot, self.safety = policy, robot, safety
+        self.control_hz = float(control_hz)
+        self.dt = 1.0 / self.control_hz
+        self.actions_per_chunk = actions_per_chunk
+        self.lead_steps = lead_steps
+        self.realtime = realtime
+        self._cameras = tuple(policy.manifest.camera_names)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-policy")
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(0.001)
+
+    # ------------------------------------------------------------------ worker side
+    def _plan(self, images, state, prompt: str, seed: int | None, skip: int, start, start_velocity) -> _Plan:
+        """Policy then safety, for a chunk that will follow the command ``start`` (runs in the worker)."""
+        t0 = time.perf_counter()
+        out = self.policy.infer(images, prompt, state, seed=seed)
+        timings = {stage: float(ms) for stage, ms in out.timings_ms.items()}
+        timings["infer"] = (time.perf_counter() - t0) * 1e3
+        raw = np.asarray(out.actions, dtype=np.float64)
+        safe = self.safety.check(raw[skip:], start, start_velocity)
+        timings["safety"] = safe.elapsed_ms
+        return _Plan(raw, skip, safe, int(out.expert), timings)
+
+    # ------------------------------------------------------------------ control side
+    def _observe(self, stats: EpisodeStats):
+        t0 = time.perf_counter()
+        state = self.robot.read_state()
+        images = self.robot.read_images()
+        stats.add_timing("observe", (time.perf_counter() - t0) * 1e3)
+        return {c: images[c] for c in self._cameras}, state
+
+    def run_episode(self, prompt: str, max_steps: int, *, stop_when: Callable[[], bool] | None = None,
+                    seed: int | None = None, on_step: Callable[[int, np.ndarray], None] | None = None) -> EpisodeStats:
+        """Drive the robot for up to ``max_steps`` control ticks, or until ``stop_when()`` after a tick.
+
+        ``seed`` makes the policy's sampling noise reproducible (chunk k uses a seed derived from it);
+        ``on_step(tick, target)`` is called after each command (keep it cheap: it runs in the loop).
+        """
+        stats = EpisodeStats(self.control_hz, self.realtime)
+        chunk_seed = (lambda k: None) if seed is None else (lambda k: seed * 100_003 + k)
+        images, state = self._observe(stats)
+        last_sent, last_step = state.copy(), np.zeros_like(state)  # at rest at the measured pose
+        plan = self._plan(images, state, prompt, chunk_seed(0), 0, last_sent, last_step / self.dt)
+        self._start_chunk(plan, last_sent, stats)
+        index = 0  # next safe target of ``plan`` to send
+        switch_at = min(self.actions_per_chunk, len(plan.safe.targets))  # where the next chunk takes over
+        pending: tuple[Future, int, int] | None = None  # (worker result, tick observed, offset it was checked at)
+        clock = time.perf_counter()
+        for tick in range(max_steps):
+            if pending is not None and index >= switch_at:
+                future, observed, checked_at = pending
+                if not self.realtime or future.done():
+                    pending = None
+                    offset = tick - observed - 1  # raw[0] was meant for the tick right after the observation
+                    new = future.result()
+                    if offset != checked_at:  # joined later than planned: check from what was really sent
+                        stats.late_switches += 1
+                        new = self._rejoin(new, offset, last_sent, last_step)
+                    if new is not None:
+                        plan, index = new, 0
+                        self._start_chunk(plan, last_sent, stats)
+                        switch_at = min(self.actions_per_chunk, len(plan.safe.targets))
+                else:
+                    stats.late_steps += 1
+            if index < len(plan.safe.targets):
+                target = plan.safe.targets[index]
+                index += 1
+            else:
+                target = last_sent  # nothing left to follow: hold
+                stats.starved_steps += 1
+            self.robot.send_targets(target)
+            stats.send_times.append(time.perf_counter())
+            last_step, last_sent = target - last_sent, target.copy()
+            stats.steps += 1
+            if on_step is not None:
+                on_step(tick, target)
+            if stop_when is not None and stop_when():
+                break
+            if pending is None and index >= switch_at - self.lead_steps:
+                images, state = self._observe(stats)
+                ahead = switch_at - index  # ticks still to run on this chunk before the switch
+                if ahead > 0:  # what will precede the next chunk: target switch_at-1 and the speed into it
+                    targets = plan.safe.targets
+                    boundary = targets[switch_at - 1]
+                    speed = (boundary - (targets[switch_at - 2] if switch_at >= 2 else last_sent)) / self.dt
+                else:
+                    ahead, boundary, speed = 0, last_sent, last_step / self.dt
+                future = self._pool.submit(self._plan, images, state, prompt, chunk_seed(stats.chunks), ahead,
+                                           boundary, speed)
+                pending = (future, tick, ahead)
+            if self.realtime:
+                delay = clock + (tick + 1) * self.dt - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+        if pending is not None:
+            pending[0].result()  # let the worker finish before the next episode resets the robot
+        return stats
+
+    def _rejoin(self, plan: _Plan, offset: int, last_sent: np.ndarray, last_step: np.ndarray) -> _Plan | None:
+        """The plan from raw index ``offset``, safety-checked from the actual last command; None if all past."""
+        if offset >= len(plan.raw):
+            return None
+        safe = self.safety.check(plan.raw[offset:], last_sent, last_step / self.dt)
+        timings = dict(plan.timings_ms, safety=plan.timings_ms["safety"] + safe.elapsed_ms)
+        return _Plan(plan.raw, offset, safe, plan.expert, timings)
+
+    def _start_chunk(self, plan: _Plan, last_sent: np.ndarray, stats: EpisodeStats) -> None:
+        stats.chunks += 1
+        stats.experts[plan.expert] += 1
+        for stage, ms in plan.timings_ms.items():
+            stats.add_timing(stage, ms)
+        stats.rejected_chunks += int(plan.safe.rejected)
+        stats.interventions.update(plan.safe.counts())
+        requested = np.abs(plan.raw[plan.offset] - last_sent)
+        sent = np.abs(plan.safe.targets[0] - last_sent)
+        names = self.robot.joint_names
+        if np.isfinite(requested).all() and requested.max() > stats.boundary_raw[0]:
+            stats.boundary_raw = (float(requested.max()), names[int(requested.argmax())])
+        if sent.max() > stats.boundary_sent[0]:
+            stats.boundary_sent = (float(sent.max()), names[int(sent.argmax())])
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
+        sys.setswitchinterval(self._switch_interval)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

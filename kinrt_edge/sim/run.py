@@ -1,0 +1,146 @@
+"""``kinrt-edge run --sim``: the policy in closed loop on the simulated DIYRobot, episode after episode.
+
+For each task and episode: reset the scene from the episode's seed, run the
+chunk executor (cameras -> runtime -> safety -> servos) until the task's
+success test holds or the step budget is spent, write the episode summary
+JSON to ``out_dir`` and print a line. ``record`` adds one video of the whole
+run, made off the control loop.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from kinrt_edge.errors import BundleError
+from kinrt_edge.executor import ChunkExecutor
+from kinrt_edge.safety import SafetyLayer
+from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim
+from kinrt_edge.sim.recorder import VideoRecorder
+from kinrt_edge.sim.tasks import TASK_NAMES, get_task
+
+
+@dataclass(frozen=True)
+class SimRunOptions:
+    tasks: tuple[str, ...]
+    episodes: int = 1
+    seed: int = 0
+    max_steps: int | None = None  # default: the task's budget
+    control_hz: float | None = None  # default: the bundle's rate
+    actions_per_chunk: int = 25
+    lead_steps: int = 2
+    realtime: bool = True
+    threads: int | None = None
+    record: Path | None = None
+    out_dir: Path = Path("runs")
+
+
+def resolve_tasks(spec: str) -> tuple[str, ...]:
+    """``all`` or a comma-separated list of task names."""
+    if spec.strip() == "all":
+        return TASK_NAMES
+    names = tuple(n.strip() for n in spec.split(",") if n.strip())
+    for name in names:
+        get_task(name)  # ConfigError names the valid ones
+    return names
+
+
+def resolve_bundle(bundle: Path | None) -> Path:
+    from kinrt_edge.bundle import default_bundle_dir
+
+    path = Path(bundle) if bundle is not None else default_bundle_dir()
+    if not (path / "manifest.json").is_file():
+        what = f"{path} is not a bundle (no manifest.json)" if bundle is not None else \
+            f"no --bundle given and the embedded default bundle is not installed ({path})"
+        raise BundleError(f"{what}; make one with `kinrt-edge init-checkpoint -o ckpt.pt` and "
+                          f"`kinrt-edge export ckpt.pt -o bundle`, then pass --bundle bundle")
+    return path
+
+
+def write_json(path: Path, payload: dict) -> None:
+    """Atomically: a temp file in the same folder, then os.replace."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(payload, f, indent=2)
+    os.chmod(tmp, 0o644)  # mkstemp makes it private; a summary is for everyone
+    os.replace(tmp, path)
+
+
+def run_sim(bundle: Path | None, options: SimRunOptions, console: Console | None = None) -> list[dict]:
+    """Run every (task, episode); return the episode summaries (also written as JSON)."""
+    from kinrt_edge.runtime import Policy
+
+    console = console or Console(stderr=True)
+    policy = Policy.load(resolve_bundle(bundle), threads=options.threads)
+    manifest = policy.manifest
+    control_hz = float(options.control_hz or manifest.control_hz or DEFAULT_CONTROL_HZ)
+    safety = SafetyLayer(control_hz)
+    recorder = VideoRecorder(options.record, tuple(manifest.camera_names), fps=control_hz) if options.record else None
+    summaries = []
+    try:
+        for task in options.tasks:
+            with DIYRobotSim(task, control_hz=control_hz, image_size=manifest.image_size,
+                             camera_names=tuple(manifest.camera_names)) as sim:
+                summaries += _run_task(policy, sim, safety, options, control_hz, recorder, console)
+    finally:
+        if recorder is not None:
+            video = recorder.close()
+            console.print(f"video: {video} ({recorder.frames} frames, {recorder.dropped} dropped)")
+    _print_table(summaries, console)
+    write_json(options.out_dir / "summary.json", {"bundle": str(resolve_bundle(bundle)), "episodes": summaries})
+    return summaries
+
+
+def _run_task(policy, sim: DIYRobotSim, safety: SafetyLayer, options: SimRunOptions, control_hz: float,
+              recorder: VideoRecorder | None, console: Console) -> list[dict]:
+    task = sim.task
+    budget = options.max_steps or round(task.max_steps * control_hz / DEFAULT_CONTROL_HZ)
+    summaries = []
+    with ChunkExecutor(policy, sim, safety, control_hz=control_hz, actions_per_chunk=options.actions_per_chunk,
+                       lead_steps=options.lead_steps, realtime=options.realtime) as executor:
+        for episode in range(options.episodes):
+            seed = options.seed + episode
+            sim.reset(seed)
+
+            def on_step(step, target, seed=seed):  # the recorder copies the physics state: cheap
+                recorder.submit(sim.model, sim.data, f"{task.name}  seed {seed}  step {step + 1}/{budget}")
+
+            stats = executor.run_episode(task.prompt, budget, stop_when=lambda: sim.succeeded, seed=seed,
+                                         on_step=on_step if recorder is not None else None)
+            summaries.append(_report(sim, seed, stats, options, console))
+    return summaries
+
+
+def _report(sim: DIYRobotSim, seed: int, stats, options: SimRunOptions, console: Console) -> dict:
+    task = sim.task
+    summary = {"task": task.name, "prompt": task.prompt, "seed": seed, "success": bool(sim.succeeded),
+               **stats.summary(), "sim_warnings": sim.warnings()}
+    write_json(options.out_dir / f"{task.name}_seed{seed}.json", summary)
+    latency = summary["latency_ms"].get("infer") or {}
+    mark = "[green]success[/]" if summary["success"] else "[red]fail[/]"
+    console.print(f"{task.name} seed {seed}: {mark} in {summary['steps']} steps, "
+                  f"{sum(summary['interventions'].values())} interventions, "
+                  f"{summary['rejected_chunks']} rejected chunks, infer p50 {latency.get('p50', float('nan')):.1f} ms")
+    return summary
+
+
+def _print_table(summaries: list[dict], console: Console) -> None:
+    table = Table(title="run --sim")
+    for column in ("task", "success", "steps (mean)", "interventions", "infer p50 ms", "max boundary jump rad"):
+        table.add_column(column)
+    for name in dict.fromkeys(s["task"] for s in summaries):
+        rows = [s for s in summaries if s["task"] == name]
+        infer = [s["latency_ms"]["infer"]["p50"] for s in rows if s["latency_ms"].get("infer")]
+        table.add_row(name, f"{sum(s['success'] for s in rows)}/{len(rows)}",
+                      f"{sum(s['steps'] for s in rows) / len(rows):.0f}",
+                      str(sum(sum(s["interventions"].values()) for s in rows)),
+                      f"{sum(infer) / len(infer):.1f}" if infer else "-",
+                      f"{max(s['boundary_jump']['sent_max'] for s in rows):.3f}")
+    console.print(table)

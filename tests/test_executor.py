@@ -1,0 +1,183 @@
+"""The chunk executor on the real simulator and safety layer, driven by chunks replayed from an expert.
+
+The replay source answers each observation with the expert's next targets,
+found by the exact joint state it was observed in. If the executor joined a
+chunk at the wrong index (a latency-compensation bug), the states would drift
+from the recording and the lookup would fail; if it joins right, the sim
+replays the demonstration bit for bit and the task succeeds.
+"""
+
+import json
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from kinrt_edge.errors import RobotMismatchError
+from kinrt_edge.executor import ChunkExecutor, check_policy_fits
+from kinrt_edge.joints import CAMERA_NAMES, JOINT_NAMES
+from kinrt_edge.safety import SafetyLayer
+from kinrt_edge.sim.env import DIYRobotSim
+from kinrt_edge.sim.expert import scripted_episode
+
+TASK, SEED = "press_button", 0
+
+
+@dataclass
+class Manifest:
+    joint_names: tuple = JOINT_NAMES
+    camera_names: tuple = CAMERA_NAMES
+    horizon: int = 50
+    action_dim: int = 14
+    control_hz: float = 20.0
+    image_size: int = 32
+
+
+@dataclass
+class Output:
+    actions: np.ndarray
+    expert: int = 0
+    router_probs: np.ndarray = None
+    timings_ms: dict = None
+
+
+class ReplayChunks:
+    """Serves the recorded expert: the chunk that follows the observed state."""
+
+    def __init__(self, states, targets, manifest=None, delay_s=0.0, poison=False, exact=True):
+        self.states, self.targets, self.exact = states, targets, exact
+        self.manifest = manifest or Manifest()
+        self.delay_s, self.poison = delay_s, poison
+        self.prompts = []
+
+    def infer(self, images, prompt, state, seed=None):
+        assert set(images) == set(self.manifest.camera_names)
+        assert all(im.shape == (32, 32, 3) for im in images.values())
+        self.prompts.append(prompt)
+        time.sleep(self.delay_s)
+        if self.exact:
+            matches = np.flatnonzero(np.all(self.states == state, axis=1))
+            assert len(matches) == 1, "observed a state the demonstration never had: the executor drifted"
+            k = matches[0]
+        else:  # the robot was allowed to leave the demonstration: continue from the nearest state
+            k = int(np.argmin(np.abs(self.states - state).sum(axis=1)))
+        chunk = self.targets[k:k + self.manifest.horizon]
+        chunk = np.vstack([chunk, np.repeat(chunk[-1:], self.manifest.horizon - len(chunk), 0)])  # (H, 14)
+        if self.poison:
+            chunk = chunk.copy()
+            chunk[5, 3] = np.nan
+        return Output(chunk.astype(np.float32).astype(np.float64), 0, np.ones(4) / 4, {"total": 0.1})
+
+
+@pytest.fixture(scope="module")
+def demonstration():
+    """States seen before, and targets sent at, every tick of one expert episode."""
+    with DIYRobotSim(TASK, image_size=32) as sim:
+        states, targets = [], []
+        for q in scripted_episode(sim, SEED):
+            q = q.astype(np.float32).astype(np.float64)  # what a float32 policy output can express
+            states.append(sim.read_state())
+            targets.append(q)
+            sim.send_targets(q)
+        assert sim.succeeded
+    return np.array(states), np.array(targets)
+
+
+@pytest.fixture
+def sim():
+    with DIYRobotSim(TASK, image_size=32) as sim:
+        sim.reset(SEED)
+        yield sim
+
+
+def run(sim, policy, steps, realtime=False, actions=10, lead=2):
+    sent = []
+    with ChunkExecutor(policy, sim, SafetyLayer(20.0), control_hz=20.0, actions_per_chunk=actions,
+                       lead_steps=lead, realtime=realtime) as executor:
+        stats = executor.run_episode("press the button", steps, stop_when=lambda: sim.succeeded,
+                                     on_step=lambda tick, target: sent.append(target.copy()))
+    return stats, np.array(sent)
+
+
+@pytest.mark.parametrize("actions,lead", [(10, 2), (7, 0), (25, 5)])
+def test_replayed_chunks_reproduce_the_demonstration(demonstration, sim, actions, lead):
+    states, targets = demonstration
+    stats, sent = run(sim, ReplayChunks(states, targets), len(targets) + 5, actions=actions, lead=lead)
+    assert sim.succeeded
+    np.testing.assert_array_equal(sent, targets[:len(sent)])
+    assert stats.interventions == {} and stats.rejected_chunks == 0
+    assert stats.chunks == 1 + (len(sent) - 1) // actions
+    assert stats.late_steps == 0 and stats.starved_steps == 0
+    assert stats.boundary_sent[0] <= SafetyLayer(20.0).max_step.max()
+
+
+def test_a_late_policy_is_joined_at_the_right_index(demonstration, sim):
+    """Inference slower than the lead: the robot runs on the old chunk's tail, then joins the new one in step."""
+    states, targets = demonstration
+    policy = ReplayChunks(states, targets, delay_s=0.25)  # 5 ticks at 20 Hz, lead is 2
+    stats, sent = run(sim, policy, 45, realtime=True)
+    assert stats.late_switches >= 1 and stats.late_steps >= 1
+    np.testing.assert_array_equal(sent, targets[:len(sent)])
+    summary = stats.summary()
+    assert summary["control_period"]["paced"] and set(summary["control_period"]["jitter_ms"]) == {"p50", "p99"}
+
+
+def test_a_starved_loop_holds_the_last_target(demonstration, sim):
+    states, targets = demonstration
+    policy = ReplayChunks(states, targets, manifest=Manifest(horizon=13), delay_s=0.5, exact=False)
+    stats, sent = run(sim, policy, 30, realtime=True)
+    assert stats.starved_steps >= 1
+    held = np.flatnonzero(np.all(np.diff(sent, axis=0) == 0, axis=1))
+    assert len(held) >= stats.starved_steps
+    np.testing.assert_array_equal(sent[:13], targets[:13])  # the first chunk, executed to its end
+
+
+def test_rejected_chunks_keep_the_robot_still(demonstration, sim):
+    states, targets = demonstration
+    start = sim.read_state()
+    stats, sent = run(sim, ReplayChunks(states, targets, poison=True, exact=False), 12)
+    assert stats.rejected_chunks == stats.chunks >= 1
+    assert stats.interventions["non_finite"] == stats.chunks
+    np.testing.assert_array_equal(sent, np.repeat(start[None], len(sent), 0))
+
+
+def test_episode_summary_is_json_with_the_loop_figures(demonstration, sim):
+    states, targets = demonstration
+    stats, _ = run(sim, ReplayChunks(states, targets), 30)
+    summary = json.loads(json.dumps(stats.summary()))
+    assert summary["steps"] == 30 and summary["chunks"] == 3
+    assert {"infer", "safety", "observe", "total"} <= set(summary["latency_ms"])
+    assert set(summary["latency_ms"]["safety"]) == {"p50", "p95"}
+    assert summary["boundary_jump"]["sent_joint"] in JOINT_NAMES
+    assert summary["control_period"] == {"nominal_ms": 50.0, "paced": False, "jitter_ms": None,
+                                         "max_jitter_ms": None}
+    assert summary["experts"] == {"0": 3}
+
+
+def test_the_prompt_reaches_the_policy(demonstration, sim):
+    states, targets = demonstration
+    policy = ReplayChunks(states, targets)
+    run(sim, policy, 5)
+    assert policy.prompts == ["press the button"]
+
+
+@pytest.mark.parametrize("change,message", [
+    (dict(joint_names=JOINT_NAMES[7:] + JOINT_NAMES[:7]), "different order"),
+    (dict(joint_names=JOINT_NAMES[:7]), "7 joints, the robot has 14"),
+    (dict(joint_names=JOINT_NAMES[:13] + ("right_wrist_extra",)), "does not have"),
+    (dict(action_dim=32), "action dimension is 32"),
+    (dict(control_hz=50.0), "trained for 50 Hz"),
+    (dict(horizon=20), "horizon of 20"),
+    (dict(camera_names=("base_0_rgb", "top_rgb")), "cameras"),
+])
+def test_a_bundle_that_does_not_fit_is_refused(sim, change, message):
+    with pytest.raises(RobotMismatchError, match=message):
+        check_policy_fits(Manifest(**change), sim, 20.0, actions_per_chunk=25, lead_steps=2)
+
+
+def test_lead_must_leave_room_in_the_chunk(sim):
+    with pytest.raises(RobotMismatchError, match="lead"):
+        check_policy_fits(Manifest(), sim, 20.0, actions_per_chunk=5, lead_steps=5)
+    with pytest.raises(RobotMismatchError, match="safety layer"):
+        ChunkExecutor(ReplayChunks(None, None), sim, SafetyLayer(10.0), control_hz=20.0)

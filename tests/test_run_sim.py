@@ -1,0 +1,98 @@
+"""`kinrt-edge run --sim` end to end, headless: a real exported bundle, ONNX Runtime, MuJoCo, safety, video.
+
+The tiny bundle is untrained, so these tests check the loop's machinery
+(summary JSON, interventions, latency figures, video), not task success.
+"""
+
+import json
+
+import cv2
+import pytest
+from typer.testing import CliRunner
+
+from kinrt_edge.cli import app
+from kinrt_edge.joints import JOINT_NAMES
+from kinrt_edge.sim.tasks import TASK_NAMES
+
+runner = CliRunner()
+
+
+def run_cli(*args):
+    return runner.invoke(app, ["run", *map(str, args)])
+
+
+def test_a_short_episode_writes_its_summary_and_video(tiny_bundle, tmp_path):
+    video = tmp_path / "run.mp4"
+    result = run_cli("--sim", "--bundle", tiny_bundle, "--task", "press_button", "--episodes", "2", "--seed", "3",
+                     "--max-steps", "30", "--actions-per-chunk", "10", "--threads", "1", "--record", video,
+                     "--out", tmp_path / "runs", "--fast")
+    assert result.exit_code == 0, result.output
+    summaries = []
+    for seed in (3, 4):
+        summary = json.loads((tmp_path / "runs" / f"press_button_seed{seed}.json").read_text())
+        summaries.append(summary)
+        assert summary["task"] == "press_button" and summary["seed"] == seed
+        assert isinstance(summary["success"], bool)
+        assert summary["steps"] == 30 or summary["success"]
+        assert summary["chunks"] == 1 + (summary["steps"] - 1) // 10
+        assert all(reason in ("position_clamped", "position_projected", "workspace_projected", "collision_projected",
+                              "velocity_limited", "acceleration_limited", "non_finite", "rejected")
+                   for reason in summary["interventions"])
+        for stage in ("infer", "prefix", "denoise", "safety", "observe"):
+            assert set(summary["latency_ms"][stage]) == {"p50", "p95"}
+            assert summary["latency_ms"][stage]["p95"] >= summary["latency_ms"][stage]["p50"] > 0
+        jump = summary["boundary_jump"]
+        assert jump["sent_joint"] in JOINT_NAMES and 0 < jump["sent_max"] <= 0.2 + 1e-9  # v_max * dt at most
+        assert summary["control_period"]["paced"] is False
+        assert summary["sim_warnings"] == {}
+    run_summary = json.loads((tmp_path / "runs" / "summary.json").read_text())
+    assert [e["seed"] for e in run_summary["episodes"]] == [3, 4]
+
+    capture = cv2.VideoCapture(str(video))
+    frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, frame = capture.read()
+    capture.release()
+    assert ok and frames == sum(s["steps"] for s in summaries)
+    assert frame.shape == (240 + 22, 3 * 240, 3)  # three camera views side by side under a caption
+    assert not list(tmp_path.glob(".*partial*"))  # written under a temporary name, then moved
+
+
+def test_realtime_episode_reports_control_jitter(tiny_bundle, tmp_path):
+    result = run_cli("--sim", "--bundle", tiny_bundle, "--task", "pick_box", "--max-steps", "12",
+                     "--actions-per-chunk", "5", "--threads", "1", "--out", tmp_path)
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "pick_box_seed0.json").read_text())
+    period = summary["control_period"]
+    assert period["paced"] is True and period["nominal_ms"] == 50.0
+    assert set(period["jitter_ms"]) == {"p50", "p99"} and period["max_jitter_ms"] >= period["jitter_ms"]["p50"]
+
+
+def test_a_rate_the_bundle_was_not_trained_for_is_refused(tiny_bundle, tmp_path):
+    result = run_cli("--sim", "--bundle", tiny_bundle, "--task", "pick_box", "--control-hz", "10", "--out", tmp_path)
+    assert result.exit_code == 1
+    assert "trained for 20 Hz" in result.output and "--control-hz 20" in result.output
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--task", "fold_laundry"], "unknown task"),
+    (["--actions-per-chunk", "60"], "horizon"),
+])
+def test_bad_options_get_one_clear_error(tiny_bundle, tmp_path, args, message):
+    result = run_cli("--sim", "--bundle", tiny_bundle, "--out", tmp_path, *args)
+    assert result.exit_code == 1 and message in result.output, result.output
+
+
+def test_a_folder_that_is_not_a_bundle_is_refused(tmp_path):
+    result = run_cli("--sim", "--bundle", tmp_path, "--out", tmp_path)
+    assert result.exit_code == 1 and "not a bundle" in result.output
+
+
+def test_run_needs_a_target():
+    result = run_cli("--task", "pick_box")
+    assert result.exit_code == 1 and "--sim" in result.output
+
+
+def test_every_task_is_offered():
+    help_text = runner.invoke(app, ["run", "--help"], env={"COLUMNS": "200"}).output
+    for name in TASK_NAMES:
+        assert name in help_text
