@@ -3,7 +3,7 @@
 ::
 
     with MotorBus(table, "can0", interface="socketcan", period_s=0.01) as robot:  # registers checked, TIMEOUT set
-        robot.enable()                          # clear error, enable at kp = 0, hold the measured pose, ramp gains
+        robot.enable()                          # clear error, enable at kp = 0, hold the measured pose, ramp kp
         while running:
             result = robot.command(targets)     # limit, one MIT frame per motor, one reply each, watchdog
     # leaving the block holds, parks at a safe speed, then disables; after a trip it damps, then disables
@@ -145,7 +145,9 @@ class MotorBus:
         self.frames_sent = 0
         self.error_frames = 0
         self.dry_run_frames: dict[str, Frame] = {}  # the frames a dry run would have sent last cycle
-        self.watchdog = Watchdog(self.motors, self.settings, self.labels, time.monotonic())
+        tolerated = (self.settings.max_missed_replies + 1) * period_s + self.reply_timeout_s
+        max_age_s = max(self.settings.max_feedback_age_ms * 1e-3, tolerated)
+        self.watchdog = Watchdog(self.motors, self.settings, self.labels, time.monotonic(), max_age_s)
         self._buses: dict[str, can.BusABC] = {}
         self._registers: dict[int, object] = {}
         self._tick = -math.inf
@@ -228,7 +230,7 @@ class MotorBus:
             self._register_round(RegisterOp.WRITE, Register.CTRL_MODE, int(ControlMode.MIT), only=other)
 
     def enable(self) -> JointState:
-        """Clear errors, enable at kp = 0, read the measured pose, hold it, ramp the gains up.
+        """Clear errors, enable at kp = 0 (damping only), read the measured pose, hold it, ramp kp up.
 
         Refuses (MotorSilentError) when a motor does not answer, and (MotorSetupError)
         when a motor is latched in a fault or sits outside its soft limits.
@@ -254,13 +256,14 @@ class MotorBus:
             refused = [self.labels[i] for i, s in enumerate(self.states) if s is not MotorState.ENABLED]
             if refused:
                 raise MotorSetupError(f"motors did not enable: {', '.join(refused)}")
+            # kp = 0: no spring toward any setpoint, only damping (kd) so the arm cannot drop while we read it.
             zeros = np.zeros(len(self.motors))
-            self._cycle(np.clip(self.positions, self._lower, self._upper), zeros, zeros, zeros, track=False)
+            self._cycle(np.clip(self.positions, self._lower, self._upper), zeros, zeros, self._kd, track=False)
             self._check_inside_limits()
             self.setpoints = np.clip(self.positions, self._lower, self._upper)
             ramp = max(1, math.ceil(self.settings.enable_ramp_s / self.period_s))
             for k in range(1, ramp + 1):
-                self._cycle(self.setpoints, zeros, self._kp * (k / ramp), self._kd * (k / ramp), track=False)
+                self._cycle(self.setpoints, zeros, self._kp * (k / ramp), self._kd, track=False)
         except MotorSetupError:
             if self.phase is Phase.ENABLED:
                 self.report = self._disable_all("enable refused")
@@ -380,6 +383,11 @@ class MotorBus:
             self.trip, self.phase = trip, Phase.OFF
             self.report = ShutdownReport(f"watchdog: {trip}", False, False, (), ())
             raise SafeStateError(trip)
+
+    @property
+    def next_cycle_at(self) -> float:
+        """The earliest ``time.monotonic()`` at which the next cycle may start (cycles are paced to ``period_s``)."""
+        return self._tick + self.period_s
 
     def _pace(self) -> None:
         wait = self._tick + self.period_s - time.monotonic()

@@ -57,7 +57,7 @@ from firmware_bridge.protocol import (
 )
 
 AMBIENT_C = 25.0
-RX_QUEUE_FRAMES = 16  # the motor side's receive buffer; a jammed firmware fills it and host sends fail
+RX_QUEUE_FRAMES = 64  # the motor side's receive buffer; a jammed firmware fills it and host sends fail
 
 
 @dataclass(frozen=True)
@@ -247,6 +247,7 @@ class VirtualFirmware:
         physics: Mapping[str, Physics] | None = None,
         rate_hz: float = 1000.0,
         seed: int = 0,
+        rx_queue_frames: int = RX_QUEUE_FRAMES,
     ):
         now = time.monotonic()
         if positions is None:
@@ -269,13 +270,15 @@ class VirtualFirmware:
         self._bus_off: set[str] = set()
         self._buses: dict[str, can.BusABC] = {}
         self._threads: list[threading.Thread] = []
+        self._rx_queue_frames = rx_queue_frames
         self.frames_received = 0
+        self.errors: list[str] = []  # firmware bugs met while serving (a frame that broke the simulator)
 
     # --- lifecycle ----------------------------------------------------------------------------------------
 
     def start(self) -> VirtualFirmware:
         for channel, motors in self._channels.items():
-            bus = can.Bus(interface="virtual", channel=channel, rx_queue_size=RX_QUEUE_FRAMES)
+            bus = can.Bus(interface="virtual", channel=channel, rx_queue_size=self._rx_queue_frames)
             self._buses[channel] = bus
             thread = threading.Thread(target=self._serve, args=(channel, bus, motors), name=f"virtual-firmware-{channel}", daemon=True)
             self._threads.append(thread)
@@ -398,6 +401,9 @@ class VirtualFirmware:
                     payload = motor.handle(msg.arbitration_id, bytes(msg.data), now)
                 except ProtocolError:
                     continue  # a real motor ignores a frame it cannot parse
+                except Exception as err:  # noqa: BLE001 - keep serving; tests assert this list stays empty
+                    self.errors.append(f"{motor.spec.joint}: {type(err).__name__}: {err}")
+                    continue
                 if payload is None or self._rng.random() < motor.drop:
                     continue
                 reply = can.Message(arbitration_id=motor.spec.master_id, data=payload, is_extended_id=False)

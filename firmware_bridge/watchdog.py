@@ -7,7 +7,9 @@ periods of the fault (one to see it, one to act at the latest):
 - a fault nibble (0x8 and above) in any reply, or an enabled motor reporting
   itself disabled (it reset, or its own TIMEOUT fired);
 - feedback stale: more than ``max_missed_replies`` replies missed in a row,
-  or a motor's last reply older than ``max_feedback_age_ms``;
+  or a motor's last reply older than ``max_feedback_age_ms`` (never tighter than
+  the missed-reply rule allows at the control rate, so it only catches a loop
+  that runs late);
 - a tracking error beyond the motor's bound (a stuck or overloaded joint);
 - a bus-off error frame (CAN_ERR_BUSOFF): python-can's ``bus.state`` is not
   implemented by socketcan or virtual buses, so error frames are watched instead;
@@ -51,8 +53,9 @@ class Trip:
 class Watchdog:
     """Per-motor reply bookkeeping and the trip rules; holds no I/O."""
 
-    def __init__(self, motors: Sequence[JointMotor], settings: BridgeSettings, labels: Sequence[str], now: float):
+    def __init__(self, motors: Sequence[JointMotor], settings: BridgeSettings, labels: Sequence[str], now: float, max_age_s: float):
         self.motors, self.settings, self.labels = tuple(motors), settings, tuple(labels)
+        self.max_age_s = max_age_s
         self.missed = [0] * len(self.motors)  # consecutive cycles without a reply
         self.last_reply = [now] * len(self.motors)
 
@@ -81,9 +84,8 @@ class Watchdog:
                 return Trip(TripKind.MOTOR_FAULT, f"{self.labels[i]} reports {states[i].name} (0x{states[i]:X})", self.motors[i].joint, cycle)
             if expect_enabled and states[i] is MotorState.DISABLED:
                 return Trip(TripKind.MOTOR_DISABLED, f"{self.labels[i]} reports DISABLED while commanded", self.motors[i].joint, cycle)
-        max_age = self.settings.max_feedback_age_ms * 1e-3
         for i, age in enumerate(self.ages(now)):
-            if self.missed[i] > self.settings.max_missed_replies or age > max_age:
+            if self.missed[i] > self.settings.max_missed_replies or age > self.max_age_s:
                 detail = f"{self.labels[i]} missed {self.missed[i]} replies in a row, last reply {age * 1e3:.0f} ms ago"
                 return Trip(TripKind.STALE_FEEDBACK, detail, self.motors[i].joint, cycle)
         if tracking_errors is not None:

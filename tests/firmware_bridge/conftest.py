@@ -47,11 +47,13 @@ def fast_table(**bridge) -> MotorTable:
 class FrameLog(can.Listener):
     """Every frame seen on a channel, from a third virtual bus (like candump)."""
 
-    def __init__(self, channel: str):
+    def __init__(self, channel: str, table: MotorTable):
+        self._replies = {m.master_id for m in table.motors}  # ids only motors send on
         self.frames: list[can.Message] = []
         self._lock = threading.Lock()
         self._bus = can.Bus(interface="virtual", channel=channel)
         self._notifier = can.Notifier(self._bus, [self], timeout=0.05)
+        self.bus: MotorBus | None = None  # whose sent frames settle() waits for
 
     def on_message_received(self, msg: can.Message) -> None:
         with self._lock:
@@ -61,6 +63,20 @@ class FrameLog(can.Listener):
         with self._lock:
             return list(self.frames)
 
+    def settle(self, host_frames: int, timeout: float = 5.0) -> list[can.Message]:
+        """Wait until the log holds the ``host_frames`` frames the host sent (it is filled by a thread)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            frames = self.snapshot()
+            sent = sum(1 for f in frames if not f.is_error_frame and f.arbitration_id not in self._replies)
+            if sent >= host_frames or time.monotonic() > deadline:
+                return frames
+            time.sleep(0.01)
+
+    def frames_now(self) -> list[can.Message]:
+        """Every frame so far, once the log has caught up with what the bridge sent."""
+        return self.settle(self.bus.frames_sent) if self.bus is not None else self.snapshot()
+
     def close(self) -> None:
         self._notifier.stop()
         self._bus.shutdown()
@@ -69,7 +85,7 @@ class FrameLog(can.Listener):
         """(joint, MitCommand) for every MIT command frame, in bus order."""
         by_id = {m.motor_id: m for m in table.motors}
         out = []
-        for msg in self.snapshot():
+        for msg in self.frames_now():
             m = by_id.get(msg.arbitration_id)
             if m is not None and decode_system(msg.data) is None:
                 out.append((m.joint, decode_mit(msg.data, m.ranges)))
@@ -79,7 +95,7 @@ class FrameLog(can.Listener):
         """(joint, 'MIT' | system command name) for every frame the host sent to a motor id."""
         by_id = {m.motor_id: m for m in table.motors}
         out = []
-        for msg in self.snapshot():
+        for msg in self.frames_now():
             m = by_id.get(msg.arbitration_id)
             if m is not None:
                 cmd = decode_system(msg.data)
@@ -101,13 +117,14 @@ def rig():
     """A factory: ``with rig(...) as r`` gives a running virtual firmware, a frame log and an unopened MotorBus."""
 
     @contextlib.contextmanager
-    def make(table: MotorTable | None = None, *, positions=None, physics=None, seed=0, **bus_options):
+    def make(table: MotorTable | None = None, *, positions=None, physics=None, seed=0, rx_queue_frames=64, **bus_options):
         table = table or fast_table()
         channel = f"bridge-test-{next(_channels)}"
         options = {"interface": "virtual", "period_s": 0.01, "reply_timeout_s": 0.25, **bus_options}
-        firmware = VirtualFirmware(table, channel, positions=positions, physics=physics, seed=seed).start()
-        log = FrameLog(channel)
+        firmware = VirtualFirmware(table, channel, positions=positions, physics=physics, seed=seed, rx_queue_frames=rx_queue_frames).start()
+        log = FrameLog(channel, table)
         bus = MotorBus(table, channel, **options)
+        log.bus = bus
         try:
             yield Rig(firmware, bus, log, table, channel)
         finally:
@@ -116,6 +133,7 @@ def rig():
             finally:
                 log.close()
                 firmware.stop()
+        assert firmware.errors == [], f"the virtual firmware broke on frames: {firmware.errors}"
 
     return make
 

@@ -9,7 +9,8 @@ from firmware_bridge.bus import Phase
 from firmware_bridge.errors import BridgeError, MotorSetupError, MotorSilentError, SafeStateError
 from firmware_bridge.protocol import TIMEOUT_UNIT_S, ControlMode, MotorState, Register, step
 
-START = [0.4, 0.3, 0.6, -0.5, 0.2, 1.0, 0.02, -0.4, 0.1, 0.9, 0.5, -0.3, -1.0, 0.03]  # inside every soft limit
+# Inside every soft limit; the gravity-loaded joints 2 and 3 hang (0) because a disabled virtual arm sinks, like a real one.
+START = [0.4, 0.0, 0.0, -0.5, 0.2, 1.0, 0.02, -0.4, 0.0, 0.0, 0.5, -0.3, -1.0, 0.03]
 
 
 def test_open_sets_timeout_and_mit_mode(rig):
@@ -27,14 +28,14 @@ def test_enable_ramps_from_the_measured_pose_without_a_jump(rig):
     with rig(positions=START) as r:
         r.bus.open()
         state = r.bus.enable()
-        np.testing.assert_allclose(state.positions, START, atol=0.1)  # gravity sags a little at low gains
+        np.testing.assert_allclose(state.positions, START, atol=0.03)
         order = r.log.commands(r.table)
         first_enable = order.index(next(c for c in order if c[1] == "ENABLE"))
         assert {c[1] for c in order[:first_enable]} == {"CLEAR_ERROR"}  # errors cleared before any enable
         assert all(c[1] != "MIT" for c in order[:first_enable])
         for m in r.table.motors:
             frames = [cmd for joint, cmd in r.log.mit_frames(r.table) if joint == m.joint]
-            assert frames[0].kp == 0.0 and frames[0].kd == 0.0  # enabled at kp = 0 first
+            assert frames[0].kp == 0.0 and frames[0].kd == pytest.approx(m.kd, abs=step(0, 5, 12))  # kp = 0, damped
             ramp = frames[1:]
             held = m.to_joint(ramp[0].position)  # the pose measured in reply to the kp = 0 frame
             assert held == pytest.approx(m.to_joint(frames[0].position), abs=0.01)
@@ -78,10 +79,10 @@ def test_wrong_mapping_register_refuses_to_start(rig):
 
 def test_joint_outside_soft_limits_refuses_to_enable(rig):
     start = list(START)
-    start[2] = -0.6  # left_joint3 below its soft limit -0.45, inside the hard stop
+    start[3] = -2.05  # left_joint4 beyond its soft limit -1.95, inside the hard stop
     with rig(positions=start) as r:
         r.bus.open()
-        with pytest.raises(MotorSetupError, match=r"left_joint3 .* at -0\.[56]\d\d \(soft limits \[-0.45, 2.65\]\)"):
+        with pytest.raises(MotorSetupError, match=r"left_joint4 .* at -2\.05\d \(soft limits \[-1.95, 1.95\]\)"):
             r.bus.enable()
         assert "ENABLE" not in {c for _, c in r.log.commands(r.table)}
 

@@ -19,7 +19,7 @@ from firmware_bridge.protocol import MotorState, Register
 from firmware_bridge.virtual_firmware import Physics
 from firmware_bridge.watchdog import TripKind
 
-START = [0.2, 0.1, 0.3, -0.2, 0.1, 0.3, 0.02, -0.2, 0.1, 0.3, 0.2, -0.1, -0.3, 0.02]
+START = [0.2, 0.0, 0.0, -0.2, 0.1, 0.3, 0.02, -0.2, 0.0, 0.0, 0.2, -0.1, -0.3, 0.02]  # joints 2 and 3 hang
 
 
 def run_until_trip(r, inject, targets=None, cycles: int = 60):
@@ -43,7 +43,7 @@ def frames_after(r, t_inject):
     from firmware_bridge.protocol import decode_mit, decode_system
 
     out = {j: [] for j in r.table.joints}
-    for msg in r.log.snapshot():
+    for msg in r.log.frames_now():
         m = by_id.get(msg.arbitration_id)
         if m is None or msg.timestamp < t_inject:
             continue
@@ -172,7 +172,7 @@ def test_bus_off(rig):
 
 
 def test_send_buffer_full(rig):
-    with rig(positions=START, send_timeout_s=0.01) as r:
+    with rig(positions=START, send_timeout_s=0.01, rx_queue_frames=16) as r:  # a 16-frame receive buffer fills in 2 cycles
         trip, k, t0 = run_until_trip(r, lambda r: r.firmware.jam())
         assert_safe_within_two_periods(r, trip, k, t0, TripKind.CAN_ERROR)
         assert "Could not send message" in trip.detail
@@ -181,10 +181,26 @@ def test_send_buffer_full(rig):
 def test_interface_down_leaves_the_motors_to_their_timeout(rig, table_with):
     import dataclasses
 
-    table = dataclasses.replace(table_with(), motor_timeout_ms=50.0)
+    table = dataclasses.replace(table_with(), motor_timeout_ms=250.0)
     with rig(table, positions=START) as r:
         trip, k, t0 = run_until_trip(r, lambda r: r.bus.can_buses[r.channel].shutdown())  # like ENETDOWN
         assert_safe_within_two_periods(r, trip, k, t0, TripKind.CAN_ERROR)
         assert "closed bus" in trip.detail and not r.bus.report.done
-        time.sleep(0.3)  # the motors hear nothing: their own TIMEOUT (50 ms) disables them
+        time.sleep(1.0)  # the motors hear nothing: their own TIMEOUT (250 ms) disables them
         assert set(r.firmware.states().values()) == {MotorState.COMMUNICATION_LOST}
+
+
+def test_late_loop_trips_on_feedback_age(rig, table_with):
+    # Four missed replies would be tolerated, but not a reply that is older than 300 ms because the loop ran late.
+    with rig(table_with(max_missed_replies=3, max_feedback_age_ms=300.0), positions=START) as r:
+        r.bus.open()
+        r.bus.enable()
+        r.firmware.drop_replies(1.0, "left_joint6")
+        r.bus.command(np.array(START))  # one reply missed: tolerated
+        assert r.bus.trip is None
+        time.sleep(0.3)  # the control loop stalls
+        with pytest.raises(SafeStateError) as err:
+            r.bus.command(np.array(START))
+        trip = err.value.trip
+        assert trip.kind is TripKind.STALE_FEEDBACK and trip.joint == "left_joint6"
+        assert "missed 2 replies in a row" in trip.detail

@@ -47,7 +47,7 @@ def test_no_out_of_limit_frame_ever_leaves_the_bridge(rig):
         drive()
         r.bus.close()  # parking frames are checked too
         assert r.bus.trip is None and r.bus.report.parked
-        frames = r.log.snapshot()
+        frames = r.log.frames_now()
 
     by_id = {m.motor_id: m for m in r.table.motors}
     period = r.bus.period_s

@@ -1,0 +1,217 @@
+"""The DIYRobot over CAN as the chunk executor's Robot: ``read_state``, ``read_images``, ``send_targets``, ``close``.
+
+    robot = CanRobot.open("can0", control_hz=20)      # or "virtual": the virtual firmware, in-process
+    q = robot.read_state()                             # (14,) JOINT_NAMES order, newest feedback
+    images = robot.read_images()                       # fresh camera frames only
+    robot.send_targets(targets)                        # returns once the targets went out (one control period)
+    robot.close()                                      # park at a safe speed, then disable
+
+A control thread owns the MotorBus and runs one request/response cycle per
+control period on the newest target, so the motors are commanded while the
+policy computes (a slow chunk never lets their TIMEOUT fire). If no new target
+arrives for ``max_hold_s`` the thread parks and stops: a hung loop must not
+hold the arm forever. A watchdog trip (the bridge is already in its safe
+state) is raised from the next call as ``SafeStateError``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from firmware_bridge.bus import JointState, MotorBus
+from firmware_bridge.errors import BridgeError
+from firmware_bridge.motor_table import MotorTable
+from firmware_bridge.virtual_firmware import VirtualFirmware
+from kinrt_edge.errors import RobotMismatchError
+from kinrt_edge.joints import CAMERA_NAMES, JOINT_NAMES
+from kinrt_edge.robot.camera import Camera, CameraRig, open_source
+
+VIRTUAL = "virtual"
+VIRTUAL_CHANNEL = "kinrt-virtual-robot"
+_virtual_robots = itertools.count()  # each virtual robot gets its own channel
+
+
+class CanRobot:
+    joint_names = JOINT_NAMES
+
+    def __init__(self, bus: MotorBus, cameras: CameraRig, *, firmware: VirtualFirmware | None = None, max_hold_s: float = 2.0):
+        self.bus, self.cameras, self.firmware = bus, cameras, firmware
+        self.control_hz = 1.0 / bus.period_s
+        self.max_hold_s = max_hold_s
+        self.limited: Counter[str] = Counter()  # bridge-side interventions by joint
+        self._state: JointState = bus.state()
+        self._target = bus.setpoints.copy()
+        self._queued = self._sent = 0  # target sequence numbers
+        self._last_target_at = time.monotonic()
+        self._error: BaseException | None = None
+        self._closing = threading.Event()
+        settings = bus.settings
+        self._longest_cycle_s = settings.park_timeout_s + settings.damping_s + 10 * bus.reply_timeout_s + 5.0
+        self._cv = threading.Condition()
+        self._thread = threading.Thread(target=self._control, name="can-robot-control", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def open(
+        cls,
+        robot: str,
+        *,
+        motors: str | Path | None = None,
+        can_interface: str = "socketcan",
+        bitrate: int | None = None,
+        control_hz: float = 20.0,
+        dry_run: bool = False,
+        cameras: dict[str, int | str] | None = None,
+        image_size: int = 224,
+        max_image_age_s: float = 0.2,
+        max_hold_s: float = 2.0,
+    ) -> CanRobot:
+        """Open ``robot`` (a CAN channel such as ``can0``, or ``virtual``), enable it safely and start its cameras.
+
+        ``cameras`` maps camera names to sources (device index, video file, image folder,
+        ``synthetic``); the default is devices 0, 1, 2 on hardware and synthetic frames on ``virtual``.
+        """
+        table = MotorTable.load(motors) if motors else MotorTable.default()
+        if table.joints != JOINT_NAMES:
+            raise RobotMismatchError(f"{table.source} drives {list(table.joints)}; the policy's joint order is {list(JOINT_NAMES)}")
+        virtual = robot == VIRTUAL
+        if cameras is None:
+            cameras = {name: ("synthetic" if virtual else i) for i, name in enumerate(CAMERA_NAMES)}
+        period = 1.0 / control_hz
+        firmware = None
+        if virtual:
+            # The virtual motors share this process's CPU and GIL with the policy: give their replies the
+            # slack a busy Python process needs; the watchdog rules themselves stay those of the table.
+            table = dataclasses.replace(table, motor_timeout_ms=max(table.motor_timeout_ms, 1000.0),
+                                        bridge=dataclasses.replace(table.bridge, max_feedback_age_ms=max(table.bridge.max_feedback_age_ms, 1000.0)))
+            channel = f"{VIRTUAL_CHANNEL}-{next(_virtual_robots)}"
+            firmware = VirtualFirmware(table, channel).start()
+            bus = MotorBus(table, channel, interface="virtual", period_s=period, reply_timeout_s=max(period, 0.25), dry_run=dry_run)
+        else:
+            bus = MotorBus(table, robot, interface=can_interface, bitrate=bitrate, period_s=period, dry_run=dry_run)
+        rig = None
+        try:
+            rig = CameraRig(
+                {name: Camera(name, open_source(spec, size=image_size, tint=i)) for i, (name, spec) in enumerate(cameras.items())},
+                max_age_s=max_image_age_s,
+            ).start()
+            rig.wait_ready()
+            bus.open()
+            bus.enable()
+            return cls(bus, rig, firmware=firmware, max_hold_s=max_hold_s)
+        except BaseException:
+            bus.close("start-up failed")
+            if rig is not None:
+                rig.close()
+            if firmware is not None:
+                firmware.stop()
+            raise
+
+    # --- the Robot interface ------------------------------------------------------------------------------
+
+    def read_state(self) -> np.ndarray:
+        self._raise_if_stopped()
+        with self._cv:
+            return self._state.positions.copy()
+
+    def read_images(self) -> dict[str, np.ndarray]:
+        return self.cameras.read_images()
+
+    def send_targets(self, targets) -> None:
+        """Hand the control thread the next (14,) targets and wait until they went out."""
+        targets = np.array(targets, dtype=float)
+        if targets.shape != (len(JOINT_NAMES),):
+            raise RobotMismatchError(f"targets must have shape ({len(JOINT_NAMES)},) in JOINT_NAMES order, got {targets.shape}")
+        with self._cv:
+            self._raise_if_stopped()
+            self._target = targets
+            self._queued += 1
+            wanted = self._queued
+            self._last_target_at = time.monotonic()
+            # Normally one period; after a trip the thread first damps and disables (bounded by the table).
+            deadline = self._last_target_at + self._longest_cycle_s
+            while self._sent < wanted and self._error is None and self._thread.is_alive():
+                if not self._cv.wait(timeout=max(0.0, deadline - time.monotonic())):
+                    raise BridgeError("the robot's control thread stopped answering")
+        self._raise_if_stopped()
+
+    def close(self) -> None:
+        """Stop the control thread (it parks, or damps after a fault, then disables), then the cameras."""
+        self._closing.set()
+        with self._cv:
+            self._cv.notify_all()
+        self._thread.join(timeout=self._longest_cycle_s)
+        self.cameras.close()
+        if self.firmware is not None:
+            self.firmware.stop()
+
+    def __enter__(self) -> CanRobot:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- reporting ----------------------------------------------------------------------------------------
+
+    def summary(self) -> dict:
+        """What the bridge did, for the episode summary."""
+        report = self.bus.report
+        return {
+            "robot": self.bus.channel,
+            "interface": self.bus.interface,
+            "dry_run": self.bus.dry_run,
+            "control_hz": self.control_hz,
+            "cycles": self.bus.cycle,
+            "frames_sent": self.bus.frames_sent,
+            "bridge_limited": dict(self.limited),
+            "trip": None if self.bus.trip is None else str(self.bus.trip),
+            "shutdown": None if report is None else {
+                "reason": report.reason, "parked": report.parked, "damped": report.damped, "done": report.done,
+                "unanswered": list(report.unanswered),
+            },
+            "camera_frames": {n: c.frames_captured for n, c in self.cameras.cameras.items()},
+            "camera_refused_stale": dict(self.cameras.refused),
+        }
+
+    # --- the control thread -------------------------------------------------------------------------------
+
+    def _raise_if_stopped(self) -> None:
+        if self._error is not None:
+            raise self._error
+        if not self._thread.is_alive() or self._closing.is_set():
+            raise BridgeError("the robot is closed")
+
+    def _control(self) -> None:
+        reason = "shutdown"
+        try:
+            while not self._closing.is_set():
+                with self._cv:  # take the newest target as late as the period allows
+                    self._cv.wait_for(lambda: self._queued > self._sent or self._closing.is_set(),
+                                      timeout=max(0.0, self.bus.next_cycle_at - time.monotonic()))
+                    target, sequence = self._target, self._queued
+                    idle = time.monotonic() - self._last_target_at
+                if idle > self.max_hold_s:
+                    reason = f"no target from the control loop for {idle:.1f} s"
+                    raise BridgeError(f"robot parked: {reason}")
+                result = self.bus.command(target)
+                with self._cv:
+                    self._state = result.state
+                    self._sent = sequence
+                    self.limited.update(joint for joint, _ in result.limited)
+                    self._cv.notify_all()
+        except BaseException as err:  # noqa: BLE001 - handed to the caller's thread
+            self._error = err
+            reason = str(err)
+        finally:
+            try:
+                self.bus.close(reason)  # park, or nothing more after a trip (already damped and disabled)
+            finally:
+                with self._cv:
+                    self._cv.notify_all()
