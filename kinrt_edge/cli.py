@@ -231,6 +231,34 @@ def train_cmd(
     console.print(f"wrote {output} ({ckpt.extra['step']} steps, {routing} routing)")
 
 
+@app.command("eval")
+@clear_errors
+def eval_cmd(
+    bundles: list[Path] = typer.Argument(..., help="One or more bundles, evaluated on the same seeds."),
+    sim: bool = typer.Option(True, "--sim", help="Evaluate in the MuJoCo sim (the only evaluator)."),
+    task: str = typer.Option("all", help="Task name(s) or all."),
+    episodes: int = typer.Option(10, min=1, help="Episodes per task."),
+    seed: int = typer.Option(10_000, help="First seed (keep it away from the training seeds)."),
+    max_steps: Optional[int] = typer.Option(None, min=1),
+    actions_per_chunk: int = typer.Option(25, min=1),
+    data: Optional[Path] = typer.Option(None, help="Held-out demonstrations for router accuracy."),
+    labels: Optional[Path] = typer.Option(None, help="labels.npz whose clustering labels --data."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON."),
+    out: Path = typer.Option(Path("runs/eval"), help="Folder for the episode summaries."),
+    threads: Optional[int] = typer.Option(None),
+):
+    """Success per task and on average (the paper's table), experts per task, router accuracy; JSON output."""
+    from kinrt_edge.evaluate import evaluate, save_report
+    from kinrt_edge.sim.run import SimRunOptions, resolve_tasks
+
+    options = SimRunOptions(tasks=resolve_tasks(task), episodes=episodes, seed=seed, max_steps=max_steps,
+                            actions_per_chunk=actions_per_chunk, realtime=False, threads=threads, out_dir=out)
+    report = evaluate(bundles, options, console, data_dir=data, labels_path=labels)
+    if json_out:
+        save_report(json_out, report)
+        console.print(f"wrote {json_out}")
+
+
 @app.command("run")
 @clear_errors
 def run(

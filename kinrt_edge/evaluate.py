@@ -1,0 +1,97 @@
+"""`kinrt-edge eval --sim BUNDLE... --task all --episodes N --seed S`: success rates shaped like the paper's table.
+
+Every bundle runs the same (task, seed) episodes through `run_sim` (the same executor and
+safety layer as `run --sim`, without real-time pacing). Per bundle: successes per task and
+their average, the histogram of experts chosen per task, and, when a held-out
+demonstration set and the clustering are given, the router's accuracy against the
+kinematic archetype labels of those frames (the labels come from the saved scaler/PCA/
+centroids, so they are the archetypes the router was trained to predict).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from kinrt_edge.sim.run import SimRunOptions, run_sim, write_json
+
+
+def router_accuracy(bundle: Path, data_dir: Path, labels_path: Path, max_frames: int = 2000, seed: int = 0) -> dict:
+    """Router choice vs archetype label on up to ``max_frames`` frames of a demonstration set."""
+    from export.clustering import load_labels  # numpy-only module of the training side
+    from kinrt_edge.dataset import DemoDataset
+    from kinrt_edge.runtime import Policy
+
+    policy = Policy.load(bundle)
+    dataset = DemoDataset(data_dir)
+    labels = load_labels(labels_path)
+    model = labels.model
+    if model is None:
+        raise ValueError(f"{labels_path} holds task-id labels; router accuracy needs kinematic archetypes")
+    rng = np.random.default_rng(seed)
+    frames = np.sort(rng.choice(len(dataset), size=min(max_frames, len(dataset)), replace=False))
+    chosen, truth, tasks = [], [], []
+    for i in frames:
+        frame = dataset.frame(int(i), horizon=labels.horizon)
+        feed = policy.prefix_inputs(frame.images, frame.prompt, frame.state)
+        chosen.append(int(policy.prefix.run(["expert"], feed)[0]))
+        truth.append(int(model.predict(frame.action_chunk[None])[0]))
+        tasks.append(frame.task)
+    chosen, truth = np.array(chosen), np.array(truth)
+    per_task = {t: float((chosen[np.array(tasks) == t] == truth[np.array(tasks) == t]).mean()) for t in sorted(set(tasks))}
+    return {"frames": int(len(frames)), "accuracy": float((chosen == truth).mean()), "per_task": per_task}
+
+
+def evaluate(bundles: list[Path], options: SimRunOptions, console: Console, data_dir: Path | None = None,
+             labels_path: Path | None = None) -> dict:
+    results = {}
+    for bundle in bundles:
+        console.print(f"[bold]evaluating {bundle}")
+        summaries = run_sim(bundle, replace(options, out_dir=options.out_dir / Path(bundle).name), console)
+        per_task: dict[str, dict] = {}
+        for s in summaries:
+            row = per_task.setdefault(s["task"], {"successes": 0, "episodes": 0, "experts": {}})
+            row["successes"] += int(s["success"])
+            row["episodes"] += 1
+            for expert, count in s["experts"].items():
+                row["experts"][expert] = row["experts"].get(expert, 0) + count
+        rates = [r["successes"] / r["episodes"] for r in per_task.values()]
+        entry = {"tasks": per_task, "average_success": float(np.mean(rates)) if rates else 0.0,
+                 "tasks_at_least_half": int(sum(r >= 0.5 for r in rates))}
+        if data_dir is not None and labels_path is not None:
+            entry["router"] = router_accuracy(Path(bundle), data_dir, labels_path)
+        results[str(bundle)] = entry
+    report = {"episodes_per_task": options.episodes, "seed": options.seed, "tasks": list(options.tasks), "bundles": results}
+    _print(report, console)
+    return report
+
+
+def _print(report: dict, console: Console) -> None:
+    tasks = report["tasks"]
+    table = Table(title=f"success # out of {report['episodes_per_task']} per task (seeds {report['seed']}..)")
+    table.add_column("bundle")
+    for t in tasks:
+        table.add_column(t.replace("_", " "), justify="right")
+    table.add_column("avg %", justify="right")
+    table.add_column("router acc", justify="right")
+    for name, entry in report["bundles"].items():
+        cells = [str(entry["tasks"].get(t, {}).get("successes", "-")) for t in tasks]
+        acc = entry.get("router", {}).get("accuracy")
+        table.add_row(Path(name).name, *cells, f"{100 * entry['average_success']:.1f}", "-" if acc is None else f"{100 * acc:.1f}%")
+    console.print(table)
+    experts = Table(title="experts chosen per task (chunks)")
+    experts.add_column("bundle")
+    experts.add_column("task")
+    experts.add_column("histogram")
+    for name, entry in report["bundles"].items():
+        for t, row in entry["tasks"].items():
+            experts.add_row(Path(name).name, t, "  ".join(f"e{k}:{v}" for k, v in sorted(row["experts"].items())))
+    console.print(experts)
+
+
+def save_report(path: Path, report: dict) -> None:
+    write_json(path, report)

@@ -1,0 +1,33 @@
+"""`kinrt-edge eval`: the report adds up, router accuracy is computed against real archetype labels."""
+
+from __future__ import annotations
+
+import json
+
+from typer.testing import CliRunner
+
+from kinrt_edge.cli import app
+
+
+def test_eval_report_on_two_bundles(tiny_bundle, tmp_path):
+    demos, labels, report = tmp_path / "demos", tmp_path / "labels.npz", tmp_path / "eval.json"
+    runner = CliRunner()
+    result = runner.invoke(app, ["collect", "--task", "press_button", "--episodes", "2", "-o", str(demos), "--image-size", "32", "--seed", "500"])
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["cluster", str(demos), "--k", "4", "-o", str(labels)])
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["eval", str(tiny_bundle), str(tiny_bundle), "--task", "press_button,pull_bottle", "--episodes", "2",
+                                 "--max-steps", "30", "--data", str(demos), "--labels", str(labels), "--json", str(report),
+                                 "--out", str(tmp_path / "runs")])
+    assert result.exit_code == 0, result.output
+    data = json.loads(report.read_text())
+    entry = data["bundles"][str(tiny_bundle)]
+    assert set(entry["tasks"]) == {"press_button", "pull_bottle"}
+    for row in entry["tasks"].values():
+        assert row["episodes"] == 2 and 0 <= row["successes"] <= 2
+        assert sum(row["experts"].values()) >= 2  # at least one chunk per episode, each with its expert
+    rates = [r["successes"] / r["episodes"] for r in entry["tasks"].values()]
+    assert abs(entry["average_success"] - sum(rates) / len(rates)) < 1e-9
+    router = entry["router"]
+    assert router["frames"] > 10 and 0.0 <= router["accuracy"] <= 1.0
+    assert set(router["per_task"]) == {"press_button"}
