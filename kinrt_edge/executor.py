@@ -42,7 +42,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from kinrt_edge.errors import RobotMismatchError
+from kinrt_edge.errors import ObservationError, RobotMismatchError
 from kinrt_edge.safety import SafetyLayer, SafetyResult
 
 
@@ -50,7 +50,7 @@ class Robot(Protocol):
     """What the executor drives. Units: rad for arm joints, m of finger travel for grippers."""
 
     joint_names: tuple[str, ...]  # must equal the policy's, in order
-    camera_names: tuple[str, ...]  # cameras this robot has
+    camera_names: tuple[str, ...]  # cameras this robot has (optional: else checked at the first frame)
 
     def read_state(self) -> np.ndarray:
         """Measured joint positions (14,), in ``joint_names`` order."""
@@ -91,7 +91,8 @@ def check_policy_fits(manifest, robot: Robot, control_hz: float, actions_per_chu
         raise RobotMismatchError(f"{actions_per_chunk} actions per chunk with {lead_steps} lead steps do not fit "
                                  f"the policy's horizon of {manifest.horizon}: need 0 <= lead < actions per chunk "
                                  f"and actions + lead <= horizon (at most {manifest.horizon - lead_steps} actions)")
-    missing = [c for c in manifest.camera_names if c not in robot.camera_names]
+    cameras = getattr(robot, "camera_names", None)  # a robot that cannot list them is checked at its first frame
+    missing = [c for c in manifest.camera_names if cameras is not None and c not in cameras]
     if missing:
         raise RobotMismatchError(f"the policy needs cameras {missing} the robot does not have "
                                  f"(robot cameras: {list(robot.camera_names)})")
@@ -206,6 +207,10 @@ class ChunkExecutor:
         state = self.robot.read_state()
         images = self.robot.read_images()
         stats.add_timing("observe", (time.perf_counter() - t0) * 1e3)
+        missing = [c for c in self._cameras if c not in images]
+        if missing:
+            raise ObservationError(f"the robot gave no frame for cameras {missing} (it gave {sorted(images)}); "
+                                   f"the policy needs {list(self._cameras)}")
         return {c: images[c] for c in self._cameras}, state
 
     def run_episode(self, prompt: str, max_steps: int, *, stop_when: Callable[[], bool] | None = None,
