@@ -121,6 +121,23 @@ def test_a_jump_becomes_a_smooth_ramp_without_overshoot(layer, home):
     assert Reason.VELOCITY_LIMITED in reasons(result)
 
 
+def test_a_fast_smooth_motion_is_only_touched_where_it_meets_a_limit(layer, home):
+    j = JOINT_NAMES.index("left_joint6")
+    speed = 0.3 * layer.max_step[j]  # per step, already moving at the start
+    start = home.copy()
+    start[j] = layer.upper[j] - 40 * speed
+    chunk = hold(start)
+    chunk[:, j] = np.minimum(start[j] + speed * np.arange(1, H + 1), layer.upper[j] + 0.05)
+    velocity = np.zeros(14)
+    velocity[j] = speed / layer.dt
+    result = layer.check(chunk, start, velocity)
+    changed = np.flatnonzero(np.any(result.targets != chunk, axis=1))
+    assert changed.min() >= 36  # the first 36 steps go out exactly as asked
+    path = np.concatenate([[start[j]], result.targets[:, j]])
+    assert np.all(np.abs(np.diff(path, 2)) <= layer.max_step_change[j] + 1e-12)  # it slows down smoothly
+    assert path.max() <= layer.upper[j]
+
+
 def test_boundary_velocity_carries_across_chunks(layer, home):
     """Arriving at speed, the next chunk may not stop dead: the acceleration limit spans the boundary."""
     velocity = np.zeros(14)

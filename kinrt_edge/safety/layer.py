@@ -170,8 +170,10 @@ class SafetyLayer:
         out = wanted.copy()
         path = np.vstack([start - velocity * self.dt, start, out[:first]])  # what was sent before ``first``
         previous, step = path[-1], path[-1] - path[-2]
+        # The chunk's own speed at each target (at the first: its speed going on), for braking onto it.
+        pace = np.diff(wanted, axis=0, prepend=wanted[:1] - (wanted[1:2] - wanted[:1] if len(wanted) > 1 else 0))
         for t in range(first, len(wanted)):
-            target = self._limit_motion(t, wanted[t], previous, step, interventions)
+            target = self._limit_motion(t, wanted[t], pace[t], previous, step, interventions)
             if not self._target_safe(target):
                 target = self._project_unsafe(t, target, wanted[t], previous, interventions)
                 if target is None:
@@ -224,9 +226,10 @@ class SafetyLayer:
                 interventions.append(Intervention(int(t), JOINT_NAMES[j], reason, float(chunk[t, j]), float(out[t, j])))
         return out
 
-    def _limit_motion(self, t: int, wanted: np.ndarray, previous: np.ndarray, step: np.ndarray,
+    def _limit_motion(self, t: int, wanted: np.ndarray, pace: np.ndarray, previous: np.ndarray, step: np.ndarray,
                       interventions: list[Intervention]) -> np.ndarray:
-        """One step toward ``wanted`` within velocity, acceleration and braking-distance bounds."""
+        """One step toward ``wanted`` (which itself moves by ``pace`` per step) within velocity,
+        acceleration and braking-distance bounds."""
         v, a = self.max_step, self.max_step_change
         brake_up, brake_down = self._braking_step(self.upper - previous), self._braking_step(previous - self.lower)
         hard_low, hard_high = np.maximum(-v, -brake_down), np.minimum(v, brake_up)
@@ -234,9 +237,10 @@ class SafetyLayer:
         stuck = low > high  # arriving too fast to honour every bound: speed and limits win over smoothness
         low, high = np.where(stuck, hard_low, low), np.where(stuck, hard_high, high)
         desired = wanted - previous
-        # Approach the wanted target no faster than one can stop on it (no overshoot), within the bounds above.
-        high = np.where(desired > 0, np.minimum(high, np.maximum(low, self._braking_step(desired))), high)
-        low = np.where(desired < 0, np.maximum(low, np.minimum(high, -self._braking_step(-desired))), low)
+        # Close the gap to the wanted path no faster than one can stop on it (no overshoot when catching up),
+        # within the bounds above: relative to the path's own pace, so following it exactly is never slowed.
+        high = np.where(desired > 0, np.minimum(high, np.maximum(low, pace + self._braking_step(desired))), high)
+        low = np.where(desired < 0, np.maximum(low, np.minimum(high, pace - self._braking_step(-desired))), low)
         moved = np.clip(desired, low, high)
         target = np.clip(previous + moved, self.lower, self.upper)
         for j in np.flatnonzero(np.abs(moved - desired) > 1e-12):
