@@ -225,7 +225,10 @@ def train_cmd(
 
         def show(r):
             acc = "" if r["router_acc"] != r["router_acc"] else f" router acc {r['router_acc']:.2f}"
-            bar.update(job, completed=r["step"], info=f"loss {r['loss']:.3f} (action {r['action_loss']:.3f}, router {r['router_loss']:.3f}){acc}")
+            info = f"loss {r['loss']:.3f} (action {r['action_loss']:.3f}, router {r['router_loss']:.3f}){acc}"
+            bar.update(job, completed=r["step"], info=info)
+            if not console.is_terminal and r["step"] % 50 == 0:  # logs to a file get a line now and then
+                console.print(f"step {r['step']}/{steps} {info} ({r['seconds']:.0f} s)")
 
         ckpt = train(data, labels, output, tc, resume=resume, progress=show)
     console.print(f"wrote {output} ({ckpt.extra['step']} steps, {routing} routing)")
@@ -274,10 +277,27 @@ def run(
     actions_per_chunk: int = typer.Option(25, min=1, help="Actions executed from each chunk before switching."),
     threads: Optional[int] = typer.Option(None, help="ONNX Runtime intra-op threads (default: all cores)."),
     realtime: bool = typer.Option(True, "--realtime/--fast", help="Sim: pace ticks like the robot, or run flat out."),
+    robot: Optional[str] = typer.Option(None, "--robot", help="Run on the DIYRobot over CAN: a channel (can0), or 'virtual' for in-process virtual motors."),
+    motors: Optional[Path] = typer.Option(None, help="Robot: motor table TOML (default: the shipped firmware_bridge/motors.toml)."),
+    can_interface: str = typer.Option("socketcan", help="Robot: python-can interface carrying the --robot channel (socketcan, slcan, pcan, ...)."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Robot: compute and log every command without enabling the motors."),
+    prompt: Optional[str] = typer.Option(None, help="Robot: the instruction (default: the prompt of --task when it names one task)."),
+    camera: Optional[list[str]] = typer.Option(None, help="Robot: NAME=SOURCE per camera: device index, video file, image folder or 'synthetic'."),
 ):
     """Run a policy in closed loop: cameras -> runtime -> safety -> actuators, chunk after chunk."""
+    if robot is not None:
+        from kinrt_edge.robot.run import RobotRunOptions, parse_cameras, resolve_prompt, run_robot
+
+        if sim:
+            raise KinRTError("choose one: --sim or --robot")
+        options = RobotRunOptions(robot=robot, prompt=resolve_prompt(prompt, task), episodes=episodes, seed=seed,
+                                  max_steps=max_steps, control_hz=control_hz, actions_per_chunk=actions_per_chunk,
+                                  threads=threads, motors=motors, can_interface=can_interface, dry_run=dry_run,
+                                  cameras=parse_cameras(camera), out_dir=out)
+        run_robot(bundle, options, console)
+        return
     if not sim:
-        raise KinRTError("say where to run: --sim for the simulated DIYRobot")
+        raise KinRTError("say where to run: --sim for the simulated DIYRobot, --robot can0 (or virtual) for the real one")
     from kinrt_edge.sim.run import SimRunOptions, resolve_tasks, run_sim
 
     options = SimRunOptions(tasks=resolve_tasks(task), episodes=episodes, seed=seed, max_steps=max_steps,
