@@ -120,11 +120,9 @@ class DIYRobotSim:
     def touching(self, body_a: str, body_b: str) -> bool:
         """Whether any geom of body_a is in contact with any geom of body_b."""
         a, b = self.model.body(body_a).id, self.model.body(body_b).id
-        for contact in self.data.contact[: self.data.ncon]:
-            pair = (self.model.geom_bodyid[contact.geom1], self.model.geom_bodyid[contact.geom2])
-            if pair == (a, b) or pair == (b, a):
-                return True
-        return False
+        first = self.model.geom_bodyid[self.data.contact.geom1]  # (ncon,) body of each contact's geoms
+        second = self.model.geom_bodyid[self.data.contact.geom2]
+        return bool(np.any(((first == a) & (second == b)) | ((first == b) & (second == a))))
 
     def held_by(self, body: str, side: str) -> bool:
         """Both fingers of one gripper touch ``body``."""
