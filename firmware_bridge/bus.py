@@ -329,8 +329,10 @@ class MotorBus:
         why += [(self.joints[i], "not finite: held") for i in np.flatnonzero(bad)]
         clipped = np.clip(t, self._lower, self._upper)
         why += [(self.joints[i], f"{t[i]:g} outside [{self._lower[i]:g}, {self._upper[i]:g}]: clamped") for i in np.flatnonzero(clipped != t)]
-        step = np.clip(clipped - self.setpoints, -self._max_step, self._max_step)
-        why += [(self.joints[i], "faster than max_velocity: rate-limited") for i in np.flatnonzero(step != clipped - self.setpoints)]
+        wanted = clipped - self.setpoints
+        step = np.clip(wanted, -self._max_step, self._max_step)
+        # Report only real cuts, not the float slack of a target planned exactly at the limit.
+        why += [(self.joints[i], "faster than max_velocity: rate-limited") for i in np.flatnonzero(np.abs(step - wanted) > 1e-9)]
         q = np.clip(self.setpoints + step, self._lower, self._upper)
         merged: dict[str, list[str]] = {}
         for joint, reason in why:

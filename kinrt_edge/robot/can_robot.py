@@ -43,6 +43,7 @@ class CanRobot:
 
     def __init__(self, bus: MotorBus, cameras: CameraRig, *, firmware: VirtualFirmware | None = None, max_hold_s: float = 2.0):
         self.bus, self.cameras, self.firmware = bus, cameras, firmware
+        self.camera_names = tuple(cameras.cameras)
         self.control_hz = 1.0 / bus.period_s
         self.max_hold_s = max_hold_s
         self.limited: Counter[str] = Counter()  # bridge-side interventions by joint

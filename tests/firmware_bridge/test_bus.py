@@ -79,10 +79,10 @@ def test_wrong_mapping_register_refuses_to_start(rig):
 
 def test_joint_outside_soft_limits_refuses_to_enable(rig):
     start = list(START)
-    start[3] = -2.05  # left_joint4 beyond its soft limit -1.95, inside the hard stop
+    start[3] = -2.05  # left_joint4 beyond its soft limit -1.99, inside the hard stop
     with rig(positions=start) as r:
         r.bus.open()
-        with pytest.raises(MotorSetupError, match=r"left_joint4 .* at -2\.05\d \(soft limits \[-1.95, 1.95\]\)"):
+        with pytest.raises(MotorSetupError, match=r"left_joint4 .* at -2\.05\d \(soft limits \[-1.99, 1.99\]\)"):
             r.bus.enable()
         assert "ENABLE" not in {c for _, c in r.log.commands(r.table)}
 
@@ -113,8 +113,8 @@ def test_limits_report_what_they_changed(rig):
         result = r.bus.command(targets)
         reasons = dict(result.limited)
         assert reasons["left_joint1"] == "not finite: held"
-        assert reasons["left_joint2"] == "99 outside [-1.5, 1.85]: clamped; faster than max_velocity: rate-limited"
-        assert "left_gripper" not in reasons  # 1 mm in 10 ms is within 0.1 m/s
+        assert reasons["left_joint2"] == "99 outside [-1.56, 1.89]: clamped; faster than max_velocity: rate-limited"
+        assert "left_gripper" not in reasons  # 1 mm in 10 ms is within 0.15 m/s
         with pytest.raises(BridgeError, match="expected 14 joint targets"):
             r.bus.command(np.zeros(7))
 

@@ -1,0 +1,121 @@
+"""``kinrt-edge run --robot CHANNEL|virtual``: the policy in closed loop on the DIYRobot over CAN.
+
+The same chunk executor as ``run --sim`` (cameras -> runtime -> safety ->
+bridge), always paced in real time. ``--robot virtual`` drives the virtual
+firmware in-process with synthetic (or replayed) camera frames; ``--dry-run``
+computes and logs every command without enabling a motor. Whatever ends the
+run (its last episode, Ctrl-C, a watchdog trip, an error), the robot is
+parked and disabled, or damped then disabled after a fault, and the episode
+summaries written so far stay on disk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rich.console import Console
+
+from kinrt_edge.errors import ConfigError
+from kinrt_edge.executor import ChunkExecutor
+from kinrt_edge.robot.can_robot import CanRobot
+from kinrt_edge.safety import SafetyLayer
+
+DEFAULT_MAX_STEPS = 400
+
+
+@dataclass(frozen=True)
+class RobotRunOptions:
+    robot: str  # a CAN channel (can0) or "virtual"
+    prompt: str
+    episodes: int = 1
+    seed: int = 0
+    max_steps: int | None = None
+    control_hz: float | None = None  # default: the bundle's rate
+    actions_per_chunk: int = 25
+    lead_steps: int = 2
+    threads: int | None = None
+    motors: Path | None = None  # motor table (default: the shipped one)
+    can_interface: str = "socketcan"
+    dry_run: bool = False
+    cameras: dict[str, str] = field(default_factory=dict)  # name -> source; empty: the robot's defaults
+    max_image_age_ms: float = 200.0
+    out_dir: Path = Path("runs")
+
+
+def parse_cameras(specs: list[str] | None) -> dict[str, str]:
+    """``["base_0_rgb=0", "left_wrist_0_rgb=replay/left.mp4"]`` -> {name: source}."""
+    cameras = {}
+    for spec in specs or []:
+        name, sep, source = spec.partition("=")
+        if not sep or not name or not source:
+            raise ConfigError(f"--camera takes NAME=SOURCE (a device index, video file, image folder or 'synthetic'), got {spec!r}")
+        cameras[name.strip()] = source.strip()
+    return cameras
+
+
+def resolve_prompt(prompt: str | None, task: str) -> str:
+    """The instruction: ``--prompt``, or the prompt of ``--task`` when it names one sim task."""
+    if prompt:
+        return prompt
+    if task == "all" or "," in task:
+        raise ConfigError("the robot needs an instruction: give --prompt TEXT (or --task with a single task name)")
+    from kinrt_edge.sim.tasks import get_task
+
+    return get_task(task).prompt
+
+
+def run_robot(bundle: Path | None, options: RobotRunOptions, console: Console | None = None) -> list[dict]:
+    """Run the episodes; return their summaries (also written as JSON under ``out_dir``)."""
+    from kinrt_edge.runtime import Policy
+    from kinrt_edge.sim.run import resolve_bundle, write_json
+
+    console = console or Console(stderr=True)
+    bundle_dir = resolve_bundle(bundle)
+    policy = Policy.load(bundle_dir, threads=options.threads)
+    manifest = policy.manifest
+    control_hz = float(options.control_hz or manifest.control_hz)
+    safety = SafetyLayer(control_hz)
+    max_steps = options.max_steps or DEFAULT_MAX_STEPS
+    mode = "dry run, motors stay disabled" if options.dry_run else "motors enabled"
+    console.print(f"robot {options.robot}: opening ({mode}) at {control_hz:g} Hz")
+    robot = CanRobot.open(
+        options.robot, motors=options.motors, can_interface=options.can_interface, control_hz=control_hz,
+        dry_run=options.dry_run, cameras=options.cameras or None, image_size=manifest.image_size,
+        max_image_age_s=options.max_image_age_ms * 1e-3,
+    )
+    summaries: list[dict] = []
+    run_summary = {"bundle": str(bundle_dir), "robot": options.robot, "prompt": options.prompt, "episodes": summaries}
+    try:
+        with ChunkExecutor(policy, robot, safety, control_hz=control_hz, actions_per_chunk=options.actions_per_chunk,
+                           lead_steps=options.lead_steps, realtime=True) as executor:
+            for episode in range(options.episodes):
+                seed = options.seed + episode
+                stats = executor.run_episode(options.prompt, max_steps, seed=seed)
+                summary = {"robot": options.robot, "prompt": options.prompt, "episode": episode, "seed": seed,
+                           **stats.summary(), "bridge": robot.summary()}
+                write_json(options.out_dir / f"robot_episode{episode}.json", summary)
+                summaries.append(summary)
+                _print_episode(summary, console)
+    except BaseException as err:
+        run_summary["stopped_by"] = f"{type(err).__name__}: {err}"
+        raise
+    finally:
+        robot.close()
+        run_summary["bridge"] = robot.summary()
+        write_json(options.out_dir / "summary.json", run_summary)
+        shutdown = run_summary["bridge"]["shutdown"] or {}
+        how = "parked" if shutdown.get("parked") else "damped" if shutdown.get("damped") else "not enabled"
+        console.print(f"robot {options.robot}: {how} and disabled ({shutdown.get('reason', 'shutdown')})")
+    return summaries
+
+
+def _print_episode(summary: dict, console: Console) -> None:
+    bridge = summary["bridge"]
+    infer = summary["latency_ms"].get("infer") or {}
+    jitter = summary["control_period"]["jitter_ms"] or {}
+    console.print(
+        f"episode {summary['episode']} (seed {summary['seed']}): {summary['steps']} steps, {summary['chunks']} chunks, "
+        f"{sum(summary['interventions'].values())} safety interventions, {sum(bridge['bridge_limited'].values())} bridge limits, "
+        f"infer p50 {infer.get('p50', float('nan')):.1f} ms, jitter p99 {jitter.get('p99', float('nan')):.1f} ms"
+    )
