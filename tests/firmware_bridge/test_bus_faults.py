@@ -9,13 +9,14 @@ command frames before it receives damping (kp = 0, kd > 0) and then disable.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 import pytest
 
 from firmware_bridge.errors import SafeStateError
-from firmware_bridge.protocol import MotorState, Register
+from firmware_bridge.protocol import MotorState, Register, decode_mit, decode_system
 from firmware_bridge.virtual_firmware import Physics
 from firmware_bridge.watchdog import TripKind
 
@@ -40,8 +41,6 @@ def run_until_trip(r, inject, targets=None, cycles: int = 60):
 def frames_after(r, t_inject):
     """Per joint, the kinds of command frames sent after the fault: 'move', 'damp', 'DISABLE'."""
     by_id = {m.motor_id: m for m in r.table.motors}
-    from firmware_bridge.protocol import decode_mit, decode_system
-
     out = {j: [] for j in r.table.joints}
     for msg in r.log.frames_now():
         m = by_id.get(msg.arbitration_id)
@@ -179,8 +178,6 @@ def test_send_buffer_full(rig):
 
 
 def test_interface_down_leaves_the_motors_to_their_timeout(rig, table_with):
-    import dataclasses
-
     table = dataclasses.replace(table_with(), motor_timeout_ms=250.0)
     with rig(table, positions=START) as r:
         trip, k, t0 = run_until_trip(r, lambda r: r.bus.can_buses[r.channel].shutdown())  # like ENETDOWN

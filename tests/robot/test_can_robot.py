@@ -1,6 +1,7 @@
 """CanRobot on the in-process virtual DIYRobot: the executor's Robot interface over the real bridge."""
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,9 +11,6 @@ from firmware_bridge.protocol import MotorState
 from kinrt_edge.errors import RobotMismatchError
 from kinrt_edge.joints import CAMERA_NAMES, JOINT_NAMES
 from kinrt_edge.robot import CanRobot
-
-MOTORS = None  # the shipped table
-
 
 def open_virtual(**options):
     return CanRobot.open("virtual", control_hz=50.0, image_size=32, **options)
@@ -81,10 +79,20 @@ def test_dry_run_never_enables():
 
 
 def test_table_with_other_joints_is_refused(tmp_path):
-    from pathlib import Path
-
     text = (Path(__file__).resolve().parents[2] / "firmware_bridge" / "motors.toml").read_text()
     path = tmp_path / "motors.toml"
     path.write_text(text.replace('joint = "left_joint1"', 'joint = "left_shoulder"'))
     with pytest.raises(RobotMismatchError, match="left_shoulder"):
         CanRobot.open("virtual", motors=path)
+
+
+def test_bridge_limits_back_up_the_safety_layer_without_cutting_it():
+    from firmware_bridge.motor_table import MotorTable
+    from kinrt_edge.safety import SafetyLayer
+
+    motors = MotorTable.default().motors
+    lower, upper = np.array([m.lower for m in motors]), np.array([m.upper for m in motors])
+    velocity = np.array([m.max_velocity for m in motors])
+    safety = SafetyLayer(20.0)
+    assert np.all(lower <= safety.lower) and np.all(upper >= safety.upper)  # every position it lets through
+    assert np.all(velocity * safety.dt >= safety.max_step - 1e-12)  # every step it lets through
