@@ -104,7 +104,10 @@ def test_safe_chunks_come_out_unchanged(start, seed):
     direction *= 0.3 * LAYER.max_step_change / np.abs(direction).max()  # gentle acceleration
     steps = np.cumsum(np.repeat(direction[None], 10, 0), axis=0)  # (10, 14) accelerating away from start
     chunk = start + np.cumsum(steps, axis=0)
-    safe = all(LAYER.is_safe_configuration(q) for q in chunk)
+    steps = np.diff(np.vstack([start, chunk]), axis=0)
+    room = np.where(steps > 0, LAYER.upper - chunk, chunk - LAYER.lower)  # (10, 14) to the limit ahead
+    can_stop = np.all(room >= steps ** 2 / (2 * LAYER.max_step_change) + np.abs(steps))  # before every limit
+    safe = can_stop and all(LAYER.is_safe_configuration(q) for q in chunk)
     result = LAYER.check(chunk, start)
     if safe:
         assert result.interventions == []
