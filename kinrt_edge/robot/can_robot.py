@@ -53,6 +53,7 @@ class CanRobot:
         self._last_target_at = time.monotonic()
         self._error: BaseException | None = None
         self._closing = threading.Event()
+        self._close_reason = "shutdown"
         settings = bus.settings
         self._longest_cycle_s = settings.park_timeout_s + settings.damping_s + 10 * bus.reply_timeout_s + 5.0
         self._cv = threading.Condition()
@@ -143,8 +144,9 @@ class CanRobot:
                     raise BridgeError("the robot's control thread stopped answering")
         self._raise_if_stopped()
 
-    def close(self) -> None:
+    def close(self, reason: str = "shutdown") -> None:
         """Stop the control thread (it parks, or damps after a fault, then disables), then the cameras."""
+        self._close_reason = reason
         self._closing.set()
         with self._cv:
             self._cv.notify_all()
@@ -190,7 +192,7 @@ class CanRobot:
             raise BridgeError("the robot is closed")
 
     def _control(self) -> None:
-        reason = "shutdown"
+        reason = None
         try:
             while not self._closing.is_set():
                 with self._cv:  # take the newest target as late as the period allows
@@ -212,7 +214,7 @@ class CanRobot:
             reason = str(err)
         finally:
             try:
-                self.bus.close(reason)  # park, or nothing more after a trip (already damped and disabled)
+                self.bus.close(reason or self._close_reason)  # park, or nothing more after a trip (already safe)
             finally:
                 with self._cv:
                     self._cv.notify_all()

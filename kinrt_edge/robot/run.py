@@ -98,10 +98,10 @@ def run_robot(bundle: Path | None, options: RobotRunOptions, console: Console | 
                 summaries.append(summary)
                 _print_episode(summary, console)
     except BaseException as err:
-        run_summary["stopped_by"] = f"{type(err).__name__}: {err}"
+        run_summary["stopped_by"] = "interrupted (Ctrl-C)" if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
         raise
     finally:
-        robot.close()
+        robot.close(run_summary.get("stopped_by", "end of run"))
         run_summary["bridge"] = robot.summary()
         write_json(options.out_dir / "summary.json", run_summary)
         shutdown = run_summary["bridge"]["shutdown"] or {}

@@ -35,7 +35,7 @@ def test_a_short_virtual_robot_episode_writes_its_summary(tiny_bundle, tmp_path)
     run_summary = json.loads((out / "summary.json").read_text())
     assert [e["episode"] for e in run_summary["episodes"]] == [0]
     shutdown = run_summary["bridge"]["shutdown"]
-    assert shutdown["parked"] and shutdown["done"]  # parked at rest, then every motor confirmed disabled
+    assert shutdown["parked"] and shutdown["done"] and shutdown["reason"] == "end of run"  # parked, then all disabled
     assert "parked and disabled" in result.output
 
 
