@@ -9,9 +9,9 @@
     ├── ConfigError                 a config file (motor table, ...) is invalid
     └── SafetyError                 the safety layer refused to let anything through
 
-``firmware_bridge`` keeps its own tree under ``firmware_bridge.errors`` because
-it knows nothing of models, but its root also derives from ``KinRTError`` so
-the CLI can print every failure the same way.
+``firmware_bridge`` keeps its own tree under ``firmware_bridge.errors`` (root
+``BridgeError(Exception)``) because it knows nothing of models and never imports
+``kinrt_edge``; the CLI's ``clear_errors`` prints both trees the same way.
 """
 
 

@@ -116,6 +116,7 @@ class EpisodeStats:
     late_switches: int = 0  # chunk switches that waited past their tick
     late_steps: int = 0  # ticks run on the previous chunk's tail while the policy was late
     starved_steps: int = 0  # ticks that held the last target: no action left at all
+    masked_camera_frames: int = 0  # camera frames missing (stale or stalled) and masked out of an observation
     interventions: Counter = field(default_factory=Counter)
     experts: Counter = field(default_factory=Counter)
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
@@ -139,6 +140,7 @@ class EpisodeStats:
             "late_switches": self.late_switches,
             "late_steps": self.late_steps,
             "starved_steps": self.starved_steps,
+            "masked_camera_frames": self.masked_camera_frames,
             "interventions": dict(sorted(self.interventions.items())),
             "experts": {str(k): v for k, v in sorted(self.experts.items())},
             "latency_ms": {stage: percentiles(v) for stage, v in self.stage_ms.items()},
@@ -207,11 +209,13 @@ class ChunkExecutor:
         state = self.robot.read_state()
         images = self.robot.read_images()
         stats.add_timing("observe", (time.perf_counter() - t0) * 1e3)
-        missing = [c for c in self._cameras if c not in images]
-        if missing:
-            raise ObservationError(f"the robot gave no frame for cameras {missing} (it gave {sorted(images)}); "
-                                   f"the policy needs {list(self._cameras)}")
-        return {c: images[c] for c in self._cameras}, state
+        frames = {c: images[c] for c in self._cameras if c in images}
+        if not frames:
+            raise ObservationError(f"no camera gave a fresh frame (the policy needs {list(self._cameras)}); "
+                                   "check the cameras and their max age")
+        # A stale or stalled camera is left out and masked by the policy rather than stalling the loop.
+        stats.masked_camera_frames += len(self._cameras) - len(frames)
+        return frames, state
 
     def run_episode(self, prompt: str, max_steps: int, *, stop_when: Callable[[], bool] | None = None,
                     seed: int | None = None, on_step: Callable[[int, np.ndarray], None] | None = None) -> EpisodeStats:

@@ -181,3 +181,36 @@ def test_lead_must_leave_room_in_the_chunk(sim):
         check_policy_fits(Manifest(), sim, 20.0, actions_per_chunk=5, lead_steps=5)
     with pytest.raises(RobotMismatchError, match="safety layer"):
         ChunkExecutor(ReplayChunks(None, None), sim, SafetyLayer(10.0), control_hz=20.0)
+
+
+class StalledWristCamera:
+    """The sim, but the left wrist camera never delivers a fresh frame (as a stalled USB camera would)."""
+
+    def __init__(self, sim, drop=("left_wrist_0_rgb",)):
+        self.sim, self.drop = sim, drop
+
+    def __getattr__(self, name):
+        return getattr(self.sim, name)
+
+    def read_images(self):
+        return {c: im for c, im in self.sim.read_images().items() if c not in self.drop}
+
+
+class RecordsCameras(ReplayChunks):
+    def infer(self, images, prompt, state, seed=None):
+        self.seen = getattr(self, "seen", []) + [set(images)]
+        return super().infer({c: images.get(c, np.zeros((32, 32, 3), np.uint8)) for c in self.manifest.camera_names}, prompt, state, seed)
+
+
+def test_a_stalled_camera_is_masked_not_fatal(demonstration, sim):
+    policy = RecordsCameras(*demonstration, exact=False)
+    stats, _ = run(StalledWristCamera(sim), policy, 30)
+    assert stats.steps == 30 and stats.masked_camera_frames == len(policy.seen) >= stats.chunks >= 1  # one per observation
+    assert all(seen == set(CAMERA_NAMES) - {"left_wrist_0_rgb"} for seen in policy.seen)
+
+
+def test_no_fresh_camera_at_all_stops_with_a_clear_error(demonstration, sim):
+    from kinrt_edge.errors import ObservationError
+
+    with pytest.raises(ObservationError, match="no camera gave a fresh frame"):
+        run(StalledWristCamera(sim, drop=CAMERA_NAMES), ReplayChunks(*demonstration, exact=False), 10)
