@@ -147,18 +147,36 @@ def export_cmd(
     steps: int = typer.Option(10, help="Fixed number of Euler denoising steps unrolled into each expert graph."),
     force: bool = typer.Option(False, help="Replace an existing bundle (only once the new one is complete)."),
     parity_samples: int = typer.Option(4, help="Seeded observations for the torch-vs-ONNX Runtime parity check."),
+    quantize: Optional[str] = typer.Option(None, help="int8: write the int8 variant (ONNX Runtime dynamic quantization), checked against fp32."),
 ):
     """Fold the router and each top-1 expert into ONNX graphs, check parity against torch, write a bundle."""
+    import tempfile
+
     from export.exporter import export_bundle
 
-    with console.status("exporting") as status:
-        manifest = export_bundle(checkpoint, output, steps=steps, force=force, parity_count=parity_samples,
+    if quantize not in (None, "int8"):
+        raise typer.BadParameter(f"--quantize {quantize!r}: the only quantization is int8")
+    if quantize and output.exists() and not force:
+        raise KinRTError(f"{output} already exists; pass --force to replace it (the old bundle is kept until the new one is complete)")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    with console.status("exporting") as status, tempfile.TemporaryDirectory(dir=output.parent, prefix=f".{output.name}.fp32-") as tmp:
+        fp32_dir = Path(tmp) / "fp32" if quantize else output
+        manifest = export_bundle(checkpoint, fp32_dir, steps=steps, force=force, parity_count=parity_samples,
                                  progress=lambda msg: status.update(msg))
+        if quantize:
+            from export.quantize import quantize_bundle
+
+            manifest = quantize_bundle(fp32_dir, output, force=force, progress=lambda msg: status.update(msg))
     parity = manifest["parity"]
     console.print(
         f"wrote {output}: prefix + {len(manifest['graphs']['experts'])} expert graphs, T={steps}; parity max abs err "
         f"{max(parity['end_to_end_max_abs_err'], *parity['expert_max_abs_err']):.2e}, router agreement {parity['router_agreement']:.0%}"
+        + (" (fp32, before quantization)" if quantize else "")
     )
+    if quantize:
+        f = manifest["fidelity"]
+        console.print(f"int8 vs fp32 on {f['samples']} observations: max abs action error {f['max_abs_err']:.2e} "
+                      f"({f['max_abs_err_pct_range']:.2f} % of the action range), router agreement {f['router_agreement']:.0%}")
 
 
 @app.command("check")
@@ -304,6 +322,71 @@ def run(
                             control_hz=control_hz, actions_per_chunk=actions_per_chunk, realtime=realtime,
                             threads=threads, record=record, out_dir=out)
     run_sim(bundle, options, console)
+
+
+@app.command("bench")
+@clear_errors
+def bench_cmd(
+    sources: Optional[list[Path]] = typer.Argument(None, help="A checkpoint and/or bundles (fp32, int8); what is missing is made in the work folder."),
+    preset: Optional[str] = typer.Option(None, help="Without sources: benchmark a random checkpoint of this preset (tiny, demo, paper)."),
+    layers: Optional[int] = typer.Option(None, help="With --preset: reduce the depth (paper widths on a small machine)."),
+    threads: int = typer.Option(2, min=1, help="Threads for every backend (ONNX Runtime intra-op, torch, the sgemm peak)."),
+    iters: int = typer.Option(20, min=1, help="Timed rounds; each runs every backend once on the same observation."),
+    warmup: int = typer.Option(3, min=0, help="Untimed rounds first."),
+    backends: Optional[str] = typer.Option(None, help="Comma-separated subset of torch,ort,ort-int8 (default: all the sources allow)."),
+    fidelity_samples: int = typer.Option(32, min=1, help="Observations for the fidelity figures (the timed ones count)."),
+    steps: int = typer.Option(10, min=1, help="Euler steps when the bench exports the checkpoint itself."),
+    work_dir: Optional[Path] = typer.Option(None, help="Keep made checkpoints/bundles here and reuse them (default: a temporary folder)."),
+    full_depth: Optional[str] = typer.Option(None, help="Extrapolate to 'LAYERS,VIT_LAYERS' (default with --preset paper --layers: 18,27)."),
+    probes: bool = typer.Option(True, help="Cold start and peak RSS in subprocesses (--no-probes skips them)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the whole report (schema: kinrt_edge/bench/schema.py)."),
+):
+    """Side-by-side CPU latency of torch eager, ONNX Runtime fp32 and int8: stages, peak, RSS, fidelity."""
+    import json
+    import os
+    import tempfile
+
+    from kinrt_edge.bench import report as bench_report
+    from kinrt_edge.bench import runner, sources as bench_sources
+
+    omp_wait_policy = runner.passive_thread_waits()  # before anything loads torch
+    wanted = None
+    if backends:
+        wanted = [b.strip() for b in backends.split(",") if b.strip()]
+        unknown = sorted(set(wanted) - set(runner.BACKENDS))
+        if unknown or not wanted:
+            raise typer.BadParameter(f"--backends: unknown {unknown}; choose from {', '.join(runner.BACKENDS)}")
+    depth = None
+    if full_depth:
+        try:
+            depth = tuple(int(x) for x in full_depth.split(","))
+            assert len(depth) == 2
+        except (ValueError, AssertionError):
+            raise typer.BadParameter(f"--full-depth {full_depth!r}: give 'LAYERS,VIT_LAYERS', e.g. 18,27") from None
+    elif preset == "paper" and layers:
+        depth = (18, 27)
+    with tempfile.TemporaryDirectory(prefix="kinrt-bench-") as tmp, console.status("preparing") as status:
+        paths = bench_sources.prepare(list(sources or []), wanted, work_dir or Path(tmp), preset, layers, steps,
+                                      progress=status.update)
+        spec = runner.BenchSpec(paths=paths, threads=threads, iters=iters, warmup=warmup, fidelity_samples=fidelity_samples,
+                                steps=_bundle_steps(paths, steps), full_depth=depth, probes=probes,
+                                omp_wait_policy=omp_wait_policy)
+        result = runner.run(spec, progress=status.update)
+    bench_report.print_report(result, Console())
+    if json_out:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        tmp_json = json_out.with_name(f".{json_out.name}.tmp")
+        tmp_json.write_text(json.dumps(result, indent=2))
+        os.replace(tmp_json, json_out)
+        console.print(f"wrote {json_out}")
+
+
+def _bundle_steps(paths: dict, default: int) -> int:
+    """The torch backend runs as many Euler steps as the bundles it is compared with."""
+    from kinrt_edge.bundle import read_manifest
+
+    bundle = paths.get("ort") or paths.get("ort-int8")
+    return read_manifest(bundle).steps if bundle else default
 
 
 def main() -> None:  # python -m kinrt_edge.cli

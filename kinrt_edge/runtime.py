@@ -14,6 +14,7 @@ start-up instead of mid-episode. The cost is the memory of N expert graphs (meas
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,13 +38,17 @@ class PolicyOutput:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
-def session_options(threads: int | None) -> ort.SessionOptions:
+def session_options(threads: int | None, spinning: bool = False) -> ort.SessionOptions:
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
     if threads:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
+    # Idle pool threads block instead of spinning: a robot computer shares its few cores with the
+    # control loop, cameras and CAN, and a pool thread that spins while its peer lost the core
+    # stalls every parallel op (BENCHMARKS.md: spinning off is the larger win there).
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     return opts
 
 
@@ -67,8 +72,31 @@ def _check_io(session: ort.InferenceSession, spec: dict, path: Path) -> None:
             raise BundleError(f"{path}: graph {kind} {got} do not match the manifest {want}; the bundle was altered, re-export it")
 
 
+def observation_feed(images: dict[str, np.ndarray], prompt: str, state: np.ndarray, *, camera_names: tuple[str, ...],
+                     image_size: int, max_tokens: int, prompt_tokenizer: tokenizer.Tokenizer, state_stats: NormStats,
+                     norm_mode: str, state_mode: str) -> dict[str, np.ndarray]:
+    """Observation -> the prefix graph's inputs (unbatched): the one definition every backend uses."""
+    image_tensor, image_masks = preprocess.images_to_tensor(images, tuple(camera_names), image_size)
+    normalized_state = state_stats.normalize(state, norm_mode)
+    tokens, token_mask = prompt_tokenizer.tokenize(prompt, max_tokens, normalized_state if state_mode == "tokens" else None)
+    feed = {"images": image_tensor, "image_masks": image_masks, "tokens": tokens, "token_mask": token_mask}
+    if state_mode == "linear":
+        feed["state"] = normalized_state
+    return feed
+
+
+def _expert_subset(experts: Sequence[int] | None, count: int) -> set[int]:
+    if experts is None:
+        return set(range(count))
+    bad = [k for k in experts if not 0 <= int(k) < count]
+    if bad or not experts:
+        raise ConfigError(f"experts={list(experts)}: choose a non-empty subset of 0..{count - 1}")
+    return {int(k) for k in experts}
+
+
 class Policy:
-    def __init__(self, manifest: Manifest, threads: int | None = None, providers: list[str] | None = None):
+    def __init__(self, manifest: Manifest, threads: int | None = None, providers: list[str] | None = None,
+                 experts: Sequence[int] | None = None, spinning: bool = False):
         self.manifest = manifest
         cfg = manifest.config
         self.norm_mode = cfg["norm_mode"]
@@ -81,14 +109,20 @@ class Policy:
         except ObservationError as err:
             raise BundleError(f"{manifest.root}: {err}") from None
         self.providers = resolve_providers(providers)
-        opts = session_options(threads)
+        opts = session_options(threads, spinning)
         self.prefix = self._session(manifest.graphs["prefix"], opts)
-        self.experts = [self._session(g, opts) for g in manifest.graphs["experts"]]
+        loaded = _expert_subset(experts, manifest.num_experts)  # all by default; a subset for memory figures
+        self.experts = [self._session(g, opts) if k in loaded else None for k, g in enumerate(manifest.graphs["experts"])]
         self._rng = np.random.default_rng()
 
     @classmethod
-    def load(cls, bundle_dir: str | Path, threads: int | None = None, providers: list[str] | None = None, verify: bool = True) -> "Policy":
-        return cls(load_bundle(bundle_dir, verify=verify), threads=threads, providers=providers)
+    def load(cls, bundle_dir: str | Path, threads: int | None = None, providers: list[str] | None = None, verify: bool = True,
+             experts: Sequence[int] | None = None, spinning: bool = False) -> "Policy":
+        return cls(load_bundle(bundle_dir, verify=verify), threads=threads, providers=providers, experts=experts, spinning=spinning)
+
+    @property
+    def loaded_experts(self) -> list[int]:
+        return [k for k, s in enumerate(self.experts) if s is not None]
 
     def _session(self, spec: dict, opts: ort.SessionOptions) -> ort.InferenceSession:
         path = self.manifest.path(spec["file"])
@@ -102,13 +136,9 @@ class Policy:
     # ------------------------------------------------------------------ transforms
     def prefix_inputs(self, images: dict[str, np.ndarray], prompt: str, state: np.ndarray) -> dict[str, np.ndarray]:
         m = self.manifest
-        image_tensor, image_masks = preprocess.images_to_tensor(images, m.camera_names, m.image_size)
-        normalized_state = self.state_stats.normalize(state, self.norm_mode)
-        tokens, token_mask = self.tokenizer.tokenize(prompt, m.max_tokens, normalized_state if self.state_mode == "tokens" else None)
-        feed = {"images": image_tensor, "image_masks": image_masks, "tokens": tokens, "token_mask": token_mask}
-        if self.state_mode == "linear":
-            feed["state"] = normalized_state
-        return feed
+        return observation_feed(images, prompt, state, camera_names=m.camera_names, image_size=m.image_size,
+                                max_tokens=m.max_tokens, prompt_tokenizer=self.tokenizer, state_stats=self.state_stats,
+                                norm_mode=self.norm_mode, state_mode=self.state_mode)
 
     def noise(self, seed: int | None) -> np.ndarray:
         rng = self._rng if seed is None else np.random.default_rng(seed)
@@ -130,6 +160,8 @@ class Policy:
         if not 0 <= chosen < len(self.experts):
             raise ObservationError(f"expert {chosen} does not exist; this bundle has {len(self.experts)} expert graphs")
         session = self.experts[chosen]
+        if session is None:
+            raise ConfigError(f"expert {chosen} was not loaded (this Policy was loaded with experts={self.loaded_experts})")
         t3 = clock()
         normalized = session.run(None, {"noise": noise, "prefix_k": prefix_k, "prefix_v": prefix_v, "prefix_mask": prefix_mask})[0]
         t4 = clock()

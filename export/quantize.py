@@ -1,0 +1,243 @@
+"""`kinrt-edge export --quantize int8`: an int8 variant of a bundle, with ONNX Runtime's dynamic quantization.
+
+Weights of every matrix product with a constant right-hand side become int8 (per output
+channel, symmetric); activations are quantized per call, so no calibration data is needed.
+Attention products (both sides computed) stay fp32. The graphs keep their names and IO,
+so the runtime loads the variant like any bundle; the manifest says `quantization: "int8"`
+and records the variant's fidelity against the fp32 bundle it came from.
+
+ORT's quantizer only rewrites a MatMul whose weight is an initializer; the exported graphs
+feed some MatMuls through a Transpose of a weight (nn.Linear layout) or through the
+folded FFN's Concat(shared, expert). Both are rewritten first, exactly:
+    MatMul(x, Transpose(W))           -> MatMul(x, W^T)             (one W^T, however many steps use it)
+    MatMul(x, Concat(A, B, axis=-1))  -> Concat(MatMul(x, A), MatMul(x, B))
+    MatMul(h, Concat(C, D, axis=0))   -> MatMul(h[..., :k], C) + MatMul(h[..., k:], D)
+so the shared half stays its own tensor: byte-identical (and stored once) in every expert graph.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import onnx
+import onnx_ir as ir
+from onnx import helper, numpy_helper, shape_inference
+
+from export import bundle_writer
+from kinrt_edge.bundle import load_bundle
+from kinrt_edge.errors import ExportError
+
+QUANTIZATION = "int8"
+QUANTIZED_OPS = ["MatMul"]
+# What `export --quantize int8` holds the variant to (checked against the fp32 bundle).
+MAX_ERR_PCT_RANGE = 2.0
+MIN_ROUTER_AGREEMENT = 0.9  # export refuses a variant that routes clearly differently; the bench reports the exact rate
+
+
+def prepare_for_quantization(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Rewrite weight Transposes and weight Concats so every weight MatMul has an initializer B (see module doc)."""
+    g = model.graph
+    inits = {t.name: t for t in g.initializer}
+    producer = {out: node for node in g.node for out in node.output}
+    transposed: dict[tuple, str] = {}
+    nodes = []
+    for node in g.node:
+        if node.op_type == "MatMul":
+            b = producer.get(node.input[1])
+            if b is not None and b.op_type == "Transpose" and b.input[0] in inits:
+                node.input[1] = _transposed(g, inits, transposed, b)
+            elif b is not None and b.op_type == "Concat" and all(i in inits for i in b.input):
+                nodes.extend(_split_concat_matmul(g, inits, node, b))
+                continue
+        nodes.append(node)
+    del g.node[:]
+    g.node.extend(nodes)
+    _drop_dead(g)
+    return model
+
+
+def _transposed(g, inits, cache, node) -> str:
+    perm = tuple(next((a.ints for a in node.attribute if a.name == "perm"), ()))
+    key = (node.input[0], perm)
+    if key not in cache:
+        w = numpy_helper.to_array(inits[node.input[0]])
+        name = f"{node.input[0]}.T"
+        g.initializer.append(numpy_helper.from_array(np.ascontiguousarray(w.transpose(perm or None)), name))
+        inits[name] = g.initializer[-1]
+        cache[key] = name
+    return cache[key]
+
+
+def _split_concat_matmul(g, inits, matmul, concat) -> list:
+    x, y = matmul.input[0], matmul.output[0]
+    parts = list(concat.input)
+    rank = len(inits[parts[0]].dims)
+    axis = next(a.i for a in concat.attribute if a.name == "axis") % rank
+    products = [f"{y}.part{i}" for i in range(len(parts))]
+    if axis == rank - 1:  # columns: each part gives its own output columns
+        return [*(helper.make_node("MatMul", [x, p], [out]) for p, out in zip(parts, products)),
+                helper.make_node("Concat", products, [y], axis=-1)]
+    if axis == rank - 2:  # rows: each part takes its slice of x's last dimension; the products add up
+        nodes, start = [], 0
+        for i, (p, out) in enumerate(zip(parts, products)):
+            k = inits[p].dims[-2]
+            names = [f"{y}.slice{i}.{what}" for what in ("starts", "ends", "axes")]
+            for name, value in zip(names, ([start], [start + k], [-1])):
+                g.initializer.append(numpy_helper.from_array(np.array(value, np.int64), name))
+            nodes += [helper.make_node("Slice", [x, *names], [f"{y}.x{i}"]), helper.make_node("MatMul", [f"{y}.x{i}", p], [out])]
+            start += k
+        total = products[0]
+        for i, out in enumerate(products[1:], 1):
+            nodes.append(helper.make_node("Add", [total, out], [y if i == len(products) - 1 else f"{y}.sum{i}"]))
+            total = nodes[-1].output[0]
+        return nodes
+    raise ExportError(f"internal: cannot split {concat.name}: Concat on axis {axis} of a rank-{rank} weight")
+
+
+def _drop_dead(g) -> None:
+    """Remove nodes and initializers nothing reads any more (the old Transposes and Concats)."""
+    outputs = {o.name for o in g.output}
+    while True:
+        used = {i for n in g.node for i in n.input} | outputs
+        dead = [n for n in g.node if not any(o in used for o in n.output)]
+        if not dead:
+            break
+        for n in dead:
+            g.node.remove(n)
+    used = {i for n in g.node for i in n.input} | outputs
+    keep = [t for t in g.initializer if t.name in used]
+    del g.initializer[:]
+    g.initializer.extend(keep)
+
+
+def keep_fp32(model: onnx.ModelProto, action_dim: int) -> list[str]:
+    """Weight MatMuls left in fp32: those that read or write the action space (the D-wide in/out
+    projections, where int8 error lands directly on the actions) and those on a single row (the
+    router on the pooled prefix, whose argmax is the expert choice). Together well under 1 % of the FLOPs."""
+    inferred = shape_inference.infer_shapes(model)
+    shapes = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim] for v in [*inferred.graph.input, *inferred.graph.value_info]}
+    weights = {t.name: list(t.dims) for t in model.graph.initializer}
+    keep = []
+    for node in model.graph.node:
+        if node.op_type == "MatMul" and node.input[1] in weights:
+            rows = int(np.prod(shapes.get(node.input[0], [0, 0])[:-1]))
+            if action_dim in weights[node.input[1]] or rows == 1:
+                keep.append(node.name)
+    return keep
+
+
+def quantize_graph(src: Path, dst: Path, action_dim: int) -> ir.Model:
+    """One graph -> its int8 version (written to dst with its own external data, returned as IR)."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    model = prepare_for_quantization(onnx.load(str(src)))
+    for i, node in enumerate(model.graph.node):  # the quantizer addresses nodes by name
+        node.name = node.name or f"node_{i}"
+    excluded = keep_fp32(model, action_dim)
+    prepared = dst.with_name(dst.stem + ".prepared.onnx")
+    onnx.save(model, str(prepared), save_as_external_data=True, location=prepared.name + ".data")
+    logging.getLogger().setLevel(logging.ERROR)  # the quantizer's "consider pre-processing" advice: done above
+    quantize_dynamic(prepared, dst, op_types_to_quantize=QUANTIZED_OPS, per_channel=True, weight_type=QuantType.QInt8,
+                     nodes_to_exclude=excluded, use_external_data_format=True, extra_options={"MatMulConstBOnly": True})
+    return ir.load(dst)
+
+
+def quantize_bundle(
+    src: str | Path,
+    out_dir: str | Path,
+    force: bool = False,
+    fidelity_samples: int = 16,
+    max_err_pct_range: float = MAX_ERR_PCT_RANGE,
+    min_router_agreement: float = MIN_ROUTER_AGREEMENT,
+    progress: Callable[[str], None] = lambda msg: None,
+) -> dict:
+    """An fp32 bundle -> its int8 variant in `out_dir`, checked against the fp32 bundle before it is moved into place."""
+    import onnxruntime
+
+    from kinrt_edge.bench import fidelity
+    from kinrt_edge.bench.observations import observation
+    from kinrt_edge.runtime import Policy
+
+    source = load_bundle(src)
+    out_dir = Path(out_dir)
+    if source.quantization:
+        raise ExportError(f"{src} is already quantized ({source.quantization}); quantize the fp32 bundle it came from")
+    if out_dir.exists() and not force:
+        raise ExportError(f"{out_dir} already exists; pass --force to replace it (the old bundle is kept until the new one is complete)")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
+    tmp.chmod(0o755)
+    try:
+        with tempfile.TemporaryDirectory(dir=tmp.parent, prefix=f".{out_dir.name}.work-") as work:
+            D = source.action_dim
+            progress("quantizing the prefix graph")
+            prefix_ir = quantize_graph(source.path(source.graphs["prefix"]["file"]), Path(work) / "prefix.onnx", D)
+            expert_irs = []
+            for k, g in enumerate(source.graphs["experts"]):
+                progress(f"quantizing expert graph {k}")
+                expert_irs.append(quantize_graph(source.path(g["file"]), Path(work) / f"expert_{k}.onnx", D))
+            graphs = {"prefix": {"file": "prefix.onnx", **bundle_writer.io_spec(prefix_ir)},
+                      "experts": [{"file": f"expert_{k}.onnx", **bundle_writer.io_spec(m)} for k, m in enumerate(expert_irs)]}
+            _check_same_io(source.graphs, graphs)
+            bundle_writer.write_graph(prefix_ir, tmp, "prefix")
+            sharing = bundle_writer.write_expert_graphs(expert_irs, tmp)
+        manifest = {k: v for k, v in source.data.items() if k != "files"}
+        manifest.update(
+            created=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            graphs=graphs,
+            weight_sharing=sharing,
+            quantization=QUANTIZATION,
+            quantization_details={
+                "tool": f"onnxruntime.quantization.quantize_dynamic (onnxruntime {onnxruntime.__version__})",
+                "weights": "int8, symmetric, per output channel",
+                "activations": "uint8, per tensor, computed per call (dynamic)",
+                "ops": QUANTIZED_OPS,
+                "kept_fp32": "attention products (no constant side), action in/out projections, the router",
+                "source_files": {name: meta["sha256"] for name, meta in source.data["files"].items()},
+            },
+            parity={**source.data.get("parity", {}), "of": "the fp32 graphs this variant was quantized from"},
+        )
+        bundle_writer.write_manifest(tmp, manifest)
+        progress(f"checking int8 against fp32 on {fidelity_samples} seeded observations")
+        fp32, int8 = Policy.load(source.root), Policy.load(tmp)
+        obs = lambda i: observation(i, fp32.manifest.camera_names, fp32.state_stats, base_seed=1)
+        figures = fidelity.run_and_compare(int8, fp32, fidelity_samples, obs, fp32.action_stats)
+        del fp32, int8
+        if figures["max_abs_err_pct_range"] > max_err_pct_range or figures["router_agreement"] < min_router_agreement:
+            raise ExportError(
+                f"int8 fidelity too low: max abs action error {figures['max_abs_err_pct_range']:.2f} % of the action range "
+                f"(limit {max_err_pct_range:g} %), router agreement {figures['router_agreement']:.0%} (limit {min_router_agreement:.0%}); "
+                "serve the fp32 bundle"
+            )
+        manifest["fidelity"] = {"reference": "fp32 bundle", "seed": 1, **figures}
+        bundle_writer.write_manifest(tmp, manifest)
+        replace_dir(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return manifest
+
+
+def _check_same_io(before: dict, after: dict) -> None:
+    pairs = [("prefix", before["prefix"], after["prefix"]), *((f"expert {k}", b, a) for k, (b, a) in enumerate(zip(before["experts"], after["experts"])))]
+    for what, b, a in pairs:
+        if (b["inputs"], b["outputs"]) != (a["inputs"], a["outputs"]):
+            raise ExportError(f"internal: quantizing changed the {what} graph's inputs/outputs; the runtime contract would break")
+
+
+def replace_dir(new: Path, target: Path) -> None:
+    """Move a finished bundle into place; an existing one is removed only after the new one is there."""
+    if target.exists():
+        old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old-"))
+        old.rmdir()
+        target.rename(old)
+        new.rename(target)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        new.rename(target)

@@ -1,0 +1,73 @@
+"""torch eager as a `kinrt-edge bench` backend: the checkpoint's own modules, run as a torch user would.
+
+Same observation transforms, noise and stage boundaries as `kinrt_edge.runtime.Policy`, so the
+per-stage figures compare like with like. The denoising loop is the training code's Euler loop
+(`KinRTPolicy.velocity`, time conditioning recomputed each step) with top-1 dispatch: only the
+shared FFN and the chosen expert run, the work the exported expert graph does. (The training
+path `sample_actions` evaluates every expert with zero weights, which would flatter the bundle.)
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from export.checkpoint import Checkpoint, load_checkpoint
+from kinrt_edge import preprocess
+from kinrt_edge.errors import ObservationError
+from kinrt_edge.runtime import PolicyOutput, observation_feed
+
+
+class TorchPolicy:
+    def __init__(self, checkpoint: str | Path | Checkpoint, steps: int, threads: int | None = None):
+        if threads:
+            torch.set_num_threads(threads)
+        self.ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+        self.model = self.ckpt.model.eval()
+        self.cfg = self.ckpt.config
+        self.steps = steps
+        self.delta_mask = np.asarray(self.ckpt.delta_mask, dtype=bool)
+
+    def _ffns(self, expert: int | None) -> list:
+        if self.model.router is None:
+            return [layer.ffn.shared for layer in self.model.expert_layers]
+        # 0.5 * shared + 0.5 * expert: MoEFFN with the renormalized top-1 weight (= 1) on `expert`
+        return [lambda z, f=layer.ffn: 0.5 * f.shared(z) + 0.5 * f.experts[expert](z) for layer in self.model.expert_layers]
+
+    @torch.inference_mode()
+    def infer(self, images: dict[str, np.ndarray], prompt: str, state: np.ndarray, seed: int | None = None,
+              expert: int | None = None) -> PolicyOutput:
+        cfg, model, clock = self.cfg, self.model, time.perf_counter
+        t0 = clock()
+        state = preprocess.check_state(state, cfg.action_dim)
+        feed = observation_feed(images, prompt, state, camera_names=cfg.camera_names, image_size=cfg.image_size,
+                                max_tokens=cfg.max_tokens, prompt_tokenizer=self.ckpt.tokenizer,
+                                state_stats=self.ckpt.state_stats, norm_mode=cfg.norm_mode, state_mode=cfg.state_mode)
+        obs = {k: torch.from_numpy(v)[None] for k, v in feed.items()}  # batch of one
+        noise = np.random.default_rng(seed).standard_normal((cfg.horizon, cfg.action_dim)).astype(np.float32)
+        x = torch.from_numpy(noise)[None]  # (1, H, D)
+        t1 = clock()
+        k, v, mask, routing = model.prefix(**obs)
+        t2 = clock()
+        probs = routing[1][0] if routing is not None else torch.ones(1)
+        chosen = int(probs.argmax()) if expert is None else int(expert)
+        if not 0 <= chosen < len(probs):
+            raise ObservationError(f"expert {chosen} does not exist; this checkpoint has {len(probs)} experts")
+        ffns = self._ffns(chosen)
+        positions, allowed = model.suffix_geometry(mask)
+        t3 = clock()
+        for i in range(self.steps):  # Euler from t=1 (noise) to t=0
+            t = torch.full((1,), 1.0 - i / self.steps)
+            x = x + (-1.0 / self.steps) * model.velocity(x, k, v, positions, allowed, model.modulations(t), ffns)
+        t4 = clock()
+        normalized = x[0].numpy()
+        actions = preprocess.actions_to_joints(normalized, self.ckpt.action_stats, cfg.norm_mode, self.delta_mask, state)
+        t5 = clock()
+        ms = lambda a, b: (b - a) * 1e3
+        timings = {"preprocess": ms(t0, t1), "prefix": ms(t1, t2), "route": ms(t2, t3), "denoise": ms(t3, t4),
+                   "denoise_per_step": ms(t3, t4) / self.steps, "postprocess": ms(t4, t5), "total": ms(t0, t5)}
+        return PolicyOutput(actions=actions, normalized_actions=normalized, expert=chosen, router_probs=probs.numpy(),
+                            timings_ms=timings)

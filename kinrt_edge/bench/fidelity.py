@@ -1,0 +1,43 @@
+"""How close one backend's chunks are to a reference's on the same observations and noise."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from kinrt_edge.bench.observations import Observation
+from kinrt_edge.normalize import NormStats
+
+
+def compare(policy, reference, outputs: list, ref_outputs: list, observations: Callable[[int], Observation],
+            action_stats: NormStats) -> dict:
+    """Max abs error of normalized actions and in % of the action range (q99 - q01); router agreement.
+
+    `outputs[i]` / `ref_outputs[i]` are both backends' chunks for observation i. Errors are taken
+    on the reference's expert: where the routers disagree, `policy` is rerun forced to it, so the
+    action error measures numerics and the agreement measures routing.
+    """
+    action_range = (action_stats.q99 - action_stats.q01).astype(np.float64)
+    worst_norm, worst_pct, agree = 0.0, 0.0, 0
+    for i, (mine, theirs) in enumerate(zip(outputs, ref_outputs)):
+        if mine.expert == theirs.expert:
+            agree += 1
+        else:
+            o = observations(i)
+            mine = policy.infer(o.images, o.prompt, o.state, seed=o.seed, expert=theirs.expert)
+        diff = np.abs(mine.actions.astype(np.float64) - theirs.actions)
+        worst_norm = max(worst_norm, float(np.abs(mine.normalized_actions - theirs.normalized_actions).max()))
+        worst_pct = max(worst_pct, float((diff / action_range).max() * 100.0))
+    n = len(outputs)
+    return {"samples": n, "max_abs_err": worst_norm, "max_abs_err_pct_range": worst_pct, "router_agreement": agree / n}
+
+
+def run_and_compare(policy, reference, count: int, observations: Callable[[int], Observation], action_stats: NormStats) -> dict:
+    """Both policies on observations 0..count-1, then `compare`."""
+    outs, refs = [], []
+    for i in range(count):
+        o = observations(i)
+        outs.append(policy.infer(o.images, o.prompt, o.state, seed=o.seed))
+        refs.append(reference.infer(o.images, o.prompt, o.state, seed=o.seed))
+    return compare(policy, reference, outs, refs, observations, action_stats)

@@ -1,0 +1,269 @@
+"""The benchmark itself: every backend on the same observations, interleaved, after warm-up.
+
+Order of work in one run:
+  1. load every backend here (and refuse backends that are not the same model);
+  2. sgemm peak (subprocess, BLAS threads fixed); cold start and peak RSS per backend, and of the
+     bundle with one vs all experts (one subprocess each, so no figure contaminates another);
+  3. warm up, then `iters` rounds in which each backend infers
+     the same observation with the same noise seed; the order rotates every round so that no
+     backend always runs right after another one's threads went idle;
+  4. fidelity against the reference backend on those observations (plus extra untimed ones);
+  5. sgemm peak again (the machine is shared: the better of the two is the peak).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from kinrt_edge.bench import fidelity, flops, stats
+from kinrt_edge.bench.observations import observation
+from kinrt_edge.bench.probe import THREAD_ENV
+from kinrt_edge.errors import ConfigError, KinRTError
+
+BACKENDS = ("torch", "ort", "ort-int8")  # also the order of the ratios: slower-expected first
+SCHEMA_VERSION = 1
+# Fidelity: each backend against the first present of these references.
+REFERENCES = {"ort": ("torch",), "ort-int8": ("ort", "torch"), "torch": ()}
+
+
+@dataclass
+class BenchSpec:
+    paths: dict[str, Path]  # backend name -> checkpoint (torch) or bundle folder (ort, ort-int8)
+    threads: int = 2
+    iters: int = 20
+    warmup: int = 3
+    fidelity_samples: int = 32
+    seed: int = 0
+    steps: int = 10  # the torch backend's Euler steps (bundles carry theirs)
+    sgemm_size: int = 2048
+    full_depth: tuple[int, int] | None = None  # (MoT layers, ViT layers) to extrapolate to
+    probes: bool = True  # subprocess figures (cold start, RSS); tests may turn them off for speed
+    omp_wait_policy: str = "default"  # what passive_thread_waits() returned
+
+
+def passive_thread_waits() -> str:
+    """Let torch's OpenMP threads wait passively, as the runtime's pool does (spinning off).
+
+    libgomp's default spin-wait turns every small parallel op into a stall when the machine has
+    other work on its cores (measured: torch eager at 2 threads 40 ms passive vs 5 s spinning on
+    a busy 2-core VM), which would compare the runtime against a broken baseline. It must be set
+    before torch loads libgomp, so the bench command calls this first; an explicit
+    OMP_WAIT_POLICY is kept. Returns the policy in force for the report.
+    """
+    if "torch" in sys.modules:  # too late: libgomp has read its environment
+        return f"{os.environ.get('OMP_WAIT_POLICY', 'default')} (torch was loaded before the bench could set it)"
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    return os.environ["OMP_WAIT_POLICY"]
+
+
+def load_backend(name: str, path: Path, threads: int, steps: int):
+    if name == "torch":
+        try:
+            from export.torch_backend import TorchPolicy
+        except ImportError as err:
+            raise ConfigError(f"the torch backend needs the training extras ({err.name} is missing): pip install 'kinrt-edge[export]'") from None
+        return TorchPolicy(path, steps=steps, threads=threads)
+    from kinrt_edge.runtime import Policy
+
+    return Policy.load(path, threads=threads)
+
+
+def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> dict:
+    names = [n for n in BACKENDS if n in spec.paths]
+    if not names:
+        raise ConfigError(f"no backend to run; choose from {list(BACKENDS)}")
+    progress("loading the backends")
+    policies = {name: load_backend(name, spec.paths[name], spec.threads, spec.steps) for name in names}
+    cfg, steps, cameras, state_stats, action_stats = _common_model(policies)  # refuse to compare different models
+    obs = lambda i: observation(i, cameras, state_stats, spec.seed)
+    load_average = os.getloadavg()
+
+    progress("sgemm peak")
+    peaks = [sgemm_peak(spec.threads, spec.sgemm_size)]
+    probes = {}
+    if spec.probes:
+        for name in names:
+            progress(f"cold start and peak RSS of {name} (subprocess)")
+            probes[name] = probe_load(name, spec.paths[name], spec.threads, "all", spec.steps)
+        if "ort" in names:
+            probes["ort:one_expert"] = probe_load("ort", spec.paths["ort"], spec.threads, "one", spec.steps)
+
+    progress(f"warm-up ({spec.warmup} rounds)")
+    for i in range(spec.warmup):
+        o = observation(i, cameras, state_stats, spec.seed + 1)  # not one of the timed observations
+        for policy in policies.values():
+            policy.infer(o.images, o.prompt, o.state, seed=o.seed)
+    e2e, stage_ms, outputs = timed_rounds(policies, obs, spec.iters, progress)
+
+    progress("fidelity")
+    fidelity_figures = measure_fidelity(policies, outputs, obs, spec.iters, max(spec.fidelity_samples, spec.iters), action_stats)
+    progress("sgemm peak (again)")
+    peaks.append(sgemm_peak(spec.threads, spec.sgemm_size))
+    peak = max(p["gflops"] for p in peaks)
+
+    prefix_f, step_f = flops.prefix_flops(cfg), flops.denoise_step_flops(cfg)
+    backends = {}
+    for name in names:
+        st = {stage: stats.summary(v) for stage, v in stage_ms[name].items() if stage != "total"}
+        prefix_gflops = prefix_f / (st["prefix"]["p50"] * 1e-3) / 1e9
+        step_gflops = step_f / (st["denoise_per_step"]["p50"] * 1e-3) / 1e9
+        backends[name] = {"path": str(spec.paths[name]), "e2e_ms": stats.summary(e2e[name]), "stages": st,
+                          "prefix_gflops": prefix_gflops, "prefix_fraction_of_peak": prefix_gflops / peak,
+                          "denoise_step_gflops": step_gflops, "denoise_step_fraction_of_peak": step_gflops / peak}
+        if name in probes:
+            backends[name].update(cold_start_ms=probes[name]["cold_start_ms"], peak_rss_mb=probes[name]["peak_rss_mb"], probe=probes[name])
+
+    main = "ort" if "ort" in backends else names[0]
+    report = {
+        "schema_version": SCHEMA_VERSION,
+        "machine": {**machine_info(), "load_average": list(load_average), "load_average_end": list(os.getloadavg())},
+        "settings": {"threads": spec.threads, "iters": spec.iters, "warmup": spec.warmup, "seed": spec.seed,
+                     "fidelity_samples": max(spec.fidelity_samples, spec.iters), "steps": steps, "backends": names,
+                     "omp_wait_policy": spec.omp_wait_policy, "ort_spinning": False, **_torch_settings(names)},
+        "model": {"config": cfg, "flops": {"prefix": prefix_f, "denoise_step": step_f,
+                                           "counted": "analytic: matrix products only (kinrt_edge/bench/flops.py)"}},
+        "sgemm_peak_gflops": peak,
+        "sgemm_runs": peaks,
+        "backends": backends,
+        "ratios": stats.backend_ratios(backends, list(BACKENDS)),
+        "fidelity": fidelity_figures,
+        "prefix_fraction_of_peak": backends[main]["prefix_fraction_of_peak"],
+        "denoise_step_fraction_of_peak": backends[main]["denoise_step_fraction_of_peak"],
+        "per_layer": per_layer(backends, cfg),
+    }
+    if "ort" in probes:
+        one, every = probes["ort:one_expert"]["peak_rss_mb"], probes["ort"]["peak_rss_mb"]
+        report["rss_mb"] = {"one_expert": one, "all_experts": every, "all_over_one": every / one,
+                            "baseline": probes["ort"]["baseline_rss_mb"]}
+    if spec.full_depth:
+        report["extrapolated"] = extrapolate(backends, cfg, *spec.full_depth)
+    return report
+
+
+def timed_rounds(policies: dict, obs, iters: int, progress) -> tuple[dict, dict, dict]:
+    """`iters` rounds; in each, every backend infers observation i with its noise seed, in a rotating order.
+
+    Returns per backend: end-to-end ms (wall clock around infer), stage ms lists, the outputs.
+    """
+    names = list(policies)
+    e2e = {n: [] for n in names}
+    stage_ms = {n: {} for n in names}
+    outputs = {n: [] for n in names}
+    for i in range(iters):
+        progress(f"round {i + 1}/{iters}")
+        o = obs(i)
+        for name in names[i % len(names):] + names[: i % len(names)]:  # no backend always follows the same one
+            t = time.perf_counter()
+            out = policies[name].infer(o.images, o.prompt, o.state, seed=o.seed)
+            e2e[name].append((time.perf_counter() - t) * 1e3)
+            for stage, ms in out.timings_ms.items():
+                stage_ms[name].setdefault(stage, []).append(ms)
+            outputs[name].append(out)
+    return e2e, stage_ms, outputs
+
+
+def _torch_settings(names: list[str]) -> dict:
+    if "torch" not in names:
+        return {}
+    import torch
+
+    return {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+
+
+def _common_model(policies: dict) -> tuple:
+    """Config, steps and the transforms' inputs all backends share; refuse to compare different models."""
+    described = {}
+    for name, p in policies.items():
+        if name == "torch":
+            cfg, steps = p.cfg.to_dict(), p.steps
+            described[name] = (cfg, steps, tuple(p.cfg.camera_names), p.ckpt.state_stats, p.ckpt.action_stats)
+        else:
+            cfg, steps = dict(p.manifest.config), p.manifest.steps
+            described[name] = (cfg, steps, p.manifest.camera_names, p.state_stats, p.action_stats)
+    first_name, first = next(iter(described.items()))
+    for name, d in described.items():
+        if d[0] != first[0] or d[1] != first[1]:
+            diff = sorted(k for k in set(d[0]) | set(first[0]) if d[0].get(k) != first[0].get(k))
+            raise ConfigError(f"{name} and {first_name} are not the same model (config differs in {diff or 'steps'}; "
+                              f"steps {d[1]} vs {first[1]}): benchmark a checkpoint with the bundle exported from it")
+    return first
+
+
+def measure_fidelity(policies: dict, outputs: dict, obs, timed: int, total: int, action_stats) -> dict:
+    """Each backend against its reference (REFERENCES) on the timed observations plus extra untimed ones."""
+    for i in range(timed, total):
+        o = obs(i)
+        for name, policy in policies.items():
+            outputs[name].append(policy.infer(o.images, o.prompt, o.state, seed=o.seed))
+    result = {}
+    for name, policy in policies.items():
+        ref = next((r for r in REFERENCES[name] if r in policies), None)
+        if ref is not None:
+            result[name] = {"reference": ref, **fidelity.compare(policy, policies[ref], outputs[name], outputs[ref], obs, action_stats)}
+    return result
+
+
+def per_layer(backends: dict, cfg: dict) -> dict:
+    """Stage time / layer count (with `--layers L` each prefix 'layer' is one ViT plus one prefix layer)."""
+    L = cfg["depth"]
+    return {name: {"prefix_ms": b["stages"]["prefix"]["p50"] / L, "denoise_step_ms": b["stages"]["denoise_per_step"]["p50"] / L}
+            for name, b in backends.items()}
+
+
+def extrapolate(backends: dict, cfg: dict, depth: int, vit_depth: int) -> dict:
+    """Full-depth latency ESTIMATED by scaling prefix and denoise time with their FLOPs (other stages kept)."""
+    full = {**cfg, "depth": depth, "vit_depth": vit_depth}
+    scale_prefix = flops.prefix_flops(full) / flops.prefix_flops(cfg)
+    scale_step = flops.denoise_step_flops(full) / flops.denoise_step_flops(cfg)
+    out = {"depth": depth, "vit_depth": vit_depth, "method": "p50 stage times scaled by the FLOP ratio of the full-depth graphs (an extrapolation, not a measurement)",
+           "prefix_flop_scale": scale_prefix, "denoise_flop_scale": scale_step, "backends": {}}
+    for name, b in backends.items():
+        st = {k: v["p50"] for k, v in b["stages"].items()}
+        prefix, denoise = st["prefix"] * scale_prefix, st["denoise"] * scale_step
+        rest = sum(v for k, v in st.items() if k not in ("prefix", "denoise", "denoise_per_step"))
+        out["backends"][name] = {"prefix_ms": prefix, "denoise_ms": denoise, "e2e_ms": prefix + denoise + rest}
+    return out
+
+
+def sgemm_peak(threads: int, size: int) -> dict:
+    env = {**os.environ, **{k: str(threads) for k in THREAD_ENV}}
+    return _probe(["sgemm", "--threads", str(threads), "--size", str(size)], env)
+
+
+def probe_load(backend: str, path: Path, threads: int, experts: str, steps: int) -> dict:
+    return _probe(["load", backend, str(path), "--threads", str(threads), "--experts", experts, "--steps", str(steps)], dict(os.environ))
+
+
+def _probe(args: list[str], env: dict) -> dict:
+    cmd = [sys.executable, "-m", "kinrt_edge.bench.probe", *args]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if result.returncode != 0:
+        tail = (result.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise KinRTError(f"benchmark probe `{' '.join(args[:2])}` failed: {tail}")
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def machine_info() -> dict:
+    import datetime as dt
+    import platform
+
+    import onnxruntime
+
+    model = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": model, "logical_cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+            "onnxruntime": onnxruntime.__version__, "numpy": np.__version__, "load_average": list(os.getloadavg()),
+            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}

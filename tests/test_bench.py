@@ -1,0 +1,115 @@
+"""`kinrt-edge bench` on the tiny preset: it runs every backend, its JSON follows the schema, its
+ratios are the quotients of its figures, its FLOP counts match the graphs. No timing asserts."""
+
+from __future__ import annotations
+
+import json
+
+import jsonschema
+import pytest
+from typer.testing import CliRunner
+
+from kinrt_edge.bench import flops, schema, stats, sources
+from kinrt_edge.bundle import load_bundle
+from kinrt_edge.cli import app
+from kinrt_edge.errors import ConfigError
+
+
+@pytest.fixture(scope="module")
+def bench_report(tiny_checkpoint, tiny_bundle, tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("bench")
+    args = ["bench", str(tiny_checkpoint), str(tiny_bundle), "--threads", "1", "--iters", "3", "--warmup", "1",
+            "--fidelity-samples", "6", "--work-dir", str(out / "work"), "--json", str(out / "bench.json")]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    for name in ("torch", "ort", "ort-int8", "sgemm peak", "fidelity"):
+        assert name in result.output
+    return json.loads((out / "bench.json").read_text())
+
+
+def test_report_follows_the_schema(bench_report):
+    schema.validate(bench_report)
+    assert set(bench_report["backends"]) == {"torch", "ort", "ort-int8"}
+    assert bench_report["settings"]["threads"] == 1
+
+
+def test_schema_rejects_a_broken_report(bench_report):
+    broken = json.loads(json.dumps(bench_report))
+    del broken["backends"]["ort"]["stages"]["prefix"]
+    with pytest.raises(jsonschema.ValidationError):
+        schema.validate(broken)
+    broken = json.loads(json.dumps(bench_report))
+    broken["ratios"]["ort/nonsense"] = {"e2e_p50": 1.0}
+    with pytest.raises(jsonschema.ValidationError):
+        schema.validate(broken)
+
+
+def test_ratios_are_quotients_of_the_reported_figures(bench_report):
+    b, ratios = bench_report["backends"], bench_report["ratios"]
+    assert set(ratios) == {"torch/ort", "torch/ort-int8", "ort/ort-int8"}
+    for pair, values in ratios.items():
+        slow, fast = pair.split("/")
+        assert values["e2e_p50"] == pytest.approx(b[slow]["e2e_ms"]["p50"] / b[fast]["e2e_ms"]["p50"], rel=1e-12)
+        for stage in ("prefix", "denoise"):
+            assert values[f"{stage}_p50"] == pytest.approx(b[slow]["stages"][stage]["p50"] / b[fast]["stages"][stage]["p50"], rel=1e-12)
+    r = bench_report
+    assert r["prefix_fraction_of_peak"] == pytest.approx(b["ort"]["prefix_gflops"] / r["sgemm_peak_gflops"], rel=1e-12)
+    assert b["ort"]["prefix_gflops"] == pytest.approx(r["model"]["flops"]["prefix"] / b["ort"]["stages"]["prefix"]["p50"] / 1e6, rel=1e-12)
+    assert r["rss_mb"]["all_over_one"] == pytest.approx(r["rss_mb"]["all_experts"] / r["rss_mb"]["one_expert"], rel=1e-12)
+    assert r["sgemm_peak_gflops"] == max(run["gflops"] for run in r["sgemm_runs"])
+
+
+def test_latency_figures_are_consistent(bench_report):
+    for name, b in bench_report["backends"].items():
+        for summary in [b["e2e_ms"], *b["stages"].values()]:
+            assert 0 <= summary["min"] <= summary["p50"] <= summary["p95"] <= summary["p99"]
+            assert summary["n"] == 3
+        for stage, summary in b["stages"].items():  # each round's end to end contains each of its stages
+            assert b["e2e_ms"]["p50"] >= summary["p50"], (name, stage)
+        steps = bench_report["settings"]["steps"]
+        assert b["stages"]["denoise_per_step"]["p50"] == pytest.approx(b["stages"]["denoise"]["p50"] / steps, rel=1e-9)
+        assert b["cold_start_ms"] > 0 and b["peak_rss_mb"] > b["probe"]["baseline_rss_mb"]
+
+
+def test_fidelity_is_real(bench_report):
+    f = bench_report["fidelity"]
+    assert f["ort"]["reference"] == "torch" and f["ort-int8"]["reference"] == "ort"
+    assert f["ort"]["samples"] == 6 and f["ort"]["router_agreement"] == 1.0
+    assert f["ort"]["max_abs_err"] < 1e-4  # the export's fp32 parity, end to end through the runtime
+    assert 0 < f["ort-int8"]["max_abs_err"]  # int8 really changed the numbers
+    assert f["ort-int8"]["max_abs_err_pct_range"] < 5.0  # close (the export gate holds it to 2 %, tests/test_quantize.py)
+
+
+def test_memory_one_vs_all_experts(bench_report):
+    rss = bench_report["rss_mb"]
+    assert rss["all_experts"] > rss["one_expert"] > rss["baseline"]
+    assert bench_report["backends"]["ort"]["probe"]["experts_loaded"] == 4
+
+
+def test_flops_match_the_onnx_graphs(tiny_bundle):
+    m = load_bundle(tiny_bundle)
+    assert flops.prefix_flops(m.config) == flops.onnx_matmul_flops(m.path("prefix.onnx"))
+    assert flops.denoise_step_flops(m.config) * m.steps == flops.onnx_matmul_flops(m.path("expert_0.onnx"))
+
+
+def test_backend_ratios_pair_order():
+    fake = {n: {"e2e_ms": {"p50": v}, "stages": {"prefix": {"p50": v / 2}}} for n, v in (("torch", 30.0), ("ort", 10.0), ("ort-int8", 4.0))}
+    r = stats.backend_ratios(fake, ["torch", "ort", "ort-int8"])
+    assert r == {"torch/ort": {"e2e_p50": 3.0, "prefix_p50": 3.0}, "torch/ort-int8": {"e2e_p50": 7.5, "prefix_p50": 7.5},
+                 "ort/ort-int8": {"e2e_p50": 2.5, "prefix_p50": 2.5}}
+
+
+def test_torch_backend_needs_the_checkpoint(tiny_bundle, tmp_path):
+    with pytest.raises(ConfigError, match="checkpoint"):
+        sources.prepare([tiny_bundle], ["torch", "ort"], tmp_path, None, None, 10)
+    result = CliRunner().invoke(app, ["bench", str(tiny_bundle), "--backends", "torch"])
+    assert result.exit_code == 1 and "checkpoint" in result.output
+
+
+def test_bench_refuses_a_different_model(tiny_bundle, tmp_path):
+    from export.checkpoint import random_checkpoint, save_checkpoint
+
+    other = tmp_path / "other.pt"
+    save_checkpoint(random_checkpoint("tiny", 0, state_mode="linear"), other)
+    result = CliRunner().invoke(app, ["bench", str(other), str(tiny_bundle), "--backends", "torch,ort", "--no-probes"])
+    assert result.exit_code == 1 and "not the same model" in result.output
