@@ -265,6 +265,7 @@ def eval_cmd(
     data: Optional[Path] = typer.Option(None, help="Held-out demonstrations for router accuracy."),
     labels: Optional[Path] = typer.Option(None, help="labels.npz whose clustering labels --data."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON."),
+    torch_checkpoint: Optional[Path] = typer.Option(None, "--torch", help="Run this checkpoint's torch policy instead (needs torch), with the bundle's manifest."),
     out: Path = typer.Option(Path("runs/eval"), help="Folder for the episode summaries."),
     threads: Optional[int] = typer.Option(None),
 ):
@@ -274,7 +275,7 @@ def eval_cmd(
 
     options = SimRunOptions(tasks=resolve_tasks(task), episodes=episodes, seed=seed, max_steps=max_steps,
                             actions_per_chunk=actions_per_chunk, realtime=False, threads=threads, out_dir=out)
-    report = evaluate(bundles, options, console, data_dir=data, labels_path=labels)
+    report = evaluate(bundles, options, console, data_dir=data, labels_path=labels, torch_checkpoint=torch_checkpoint)
     if json_out:
         save_report(json_out, report)
         console.print(f"wrote {json_out}")

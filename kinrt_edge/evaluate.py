@@ -46,12 +46,30 @@ def router_accuracy(bundle: Path, data_dir: Path, labels_path: Path, max_frames:
     return {"frames": int(len(frames)), "accuracy": float((chosen == truth).mean()), "per_task": per_task}
 
 
+class TorchSimPolicy:
+    """The checkpoint's torch policy behind the runtime's interface, with the exported bundle's manifest
+    (same names, rates, steps), so torch and the bundle run the very same episodes."""
+
+    def __init__(self, checkpoint: Path, bundle: Path, threads: int | None):
+        from export.torch_backend import TorchPolicy
+        from kinrt_edge.bundle import load_bundle
+
+        self.manifest = load_bundle(bundle)
+        self.torch = TorchPolicy(checkpoint, steps=self.manifest.steps, threads=threads)
+
+    def infer(self, images, prompt, state, seed=None, expert=None):
+        return self.torch.infer(images, prompt, state, seed=seed, expert=expert)
+
+
 def evaluate(bundles: list[Path], options: SimRunOptions, console: Console, data_dir: Path | None = None,
-             labels_path: Path | None = None) -> dict:
+             labels_path: Path | None = None, torch_checkpoint: Path | None = None) -> dict:
+    """Evaluate each bundle; with ``torch_checkpoint``, the torch policy runs instead, using the first bundle's manifest."""
     results = {}
     for bundle in bundles:
-        console.print(f"[bold]evaluating {bundle}")
-        summaries = run_sim(bundle, replace(options, out_dir=options.out_dir / Path(bundle).name), console)
+        name = f"torch:{Path(torch_checkpoint).name}" if torch_checkpoint else str(bundle)
+        console.print(f"[bold]evaluating {name}")
+        policy = TorchSimPolicy(torch_checkpoint, bundle, options.threads) if torch_checkpoint else None
+        summaries = run_sim(bundle, replace(options, out_dir=options.out_dir / Path(name).name), console, policy=policy)
         per_task: dict[str, dict] = {}
         for s in summaries:
             row = per_task.setdefault(s["task"], {"successes": 0, "episodes": 0, "experts": {}})
@@ -64,7 +82,7 @@ def evaluate(bundles: list[Path], options: SimRunOptions, console: Console, data
                  "tasks_at_least_half": int(sum(r >= 0.5 for r in rates))}
         if data_dir is not None and labels_path is not None:
             entry["router"] = router_accuracy(Path(bundle), data_dir, labels_path)
-        results[str(bundle)] = entry
+        results[name] = entry
     report = {"episodes_per_task": options.episodes, "seed": options.seed, "tasks": list(options.tasks), "bundles": results}
     _print(report, console)
     return report

@@ -31,3 +31,17 @@ def test_eval_report_on_two_bundles(tiny_bundle, tmp_path):
     router = entry["router"]
     assert router["frames"] > 10 and 0.0 <= router["accuracy"] <= 1.0
     assert set(router["per_task"]) == {"press_button"}
+
+
+def test_eval_runs_the_torch_policy_on_the_same_episodes(tiny_checkpoint, tiny_bundle, tmp_path):
+    """`--torch`: the checkpoint's torch policy in the same loop; with the same seeds it chooses the experts the bundle does."""
+    runner, reports = CliRunner(), {}
+    for name, extra in (("bundle", []), ("torch", ["--torch", str(tiny_checkpoint)])):
+        path = tmp_path / f"{name}.json"
+        result = runner.invoke(app, ["eval", str(tiny_bundle), *extra, "--task", "pick_box", "--episodes", "1", "--max-steps", "30",
+                                     "--json", str(path), "--out", str(tmp_path / name), "--threads", "1"])
+        assert result.exit_code == 0, result.output
+        reports[name] = json.loads(path.read_text())["bundles"]
+    (torch_entry,) = reports["torch"].values()
+    assert list(reports["torch"]) == [f"torch:{tiny_checkpoint.name}"]
+    assert torch_entry["tasks"]["pick_box"]["experts"] == reports["bundle"][str(tiny_bundle)]["tasks"]["pick_box"]["experts"]

@@ -73,12 +73,16 @@ def write_json(path: Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
-def run_sim(bundle: Path | None, options: SimRunOptions, console: Console | None = None) -> list[dict]:
-    """Run every (task, episode); return the episode summaries (also written as JSON)."""
+def run_sim(bundle: Path | None, options: SimRunOptions, console: Console | None = None, policy=None) -> list[dict]:
+    """Run every (task, episode); return the episode summaries (also written as JSON).
+
+    ``policy``: any object with the runtime's ``manifest`` and ``infer`` (e.g. the torch policy in
+    evaluation) instead of loading ``bundle``.
+    """
     from kinrt_edge.runtime import Policy
 
     console = console or Console(stderr=True)
-    policy = Policy.load(resolve_bundle(bundle), threads=options.threads)
+    policy = policy or Policy.load(resolve_bundle(bundle), threads=options.threads)
     manifest = policy.manifest
     control_hz = float(options.control_hz or manifest.control_hz or DEFAULT_CONTROL_HZ)
     safety = SafetyLayer(control_hz)
