@@ -280,7 +280,24 @@ def study_sharing(bundle: Path, threads: int, rounds: int, **_) -> dict:
                 result = subprocess.run(cmd, capture_output=True, text=True, check=True)
                 runs[experts] = json.loads(result.stdout.strip().splitlines()[-1])
             out[variant] = {**runs, "all_over_one": runs["all"]["peak_rss_mb"] / runs["one"]["peak_rss_mb"]}
+        out["speed"] = _sharing_speed(bundle, Path(tmp), threads, rounds)
     return out
+
+
+def _sharing_speed(bundle: Path, separate_dir: Path, threads: int, rounds: int) -> dict:
+    """Expert graph 0 as the default runtime loads it vs fully shared (separate + shared + no prepacking), interleaved."""
+    m = load_bundle(bundle, verify=False)
+    inputs = Inputs(bundle, threads)
+    opts = session_options(threads)
+    opts.add_session_config_entry("session.disable_prepacking", "1")
+    values = _mapped_values(json.loads((separate_dir / "shared.json").read_text()), separate_dir)
+    for name, value in values.items():
+        opts.add_initializer(name, value)
+    _KEEP.append(values)  # ORT reads the user's buffers: the OrtValues must outlive the session
+    shared = ort.InferenceSession(str(separate_dir / "expert_0.onnx"), opts, providers=["CPUExecutionProvider"])
+    default = _session(m.path(m.graphs["experts"][0]["file"]), threads)
+    feed = inputs.expert_feed
+    return interleaved({"default": lambda: default.run(None, feed), "separate+shared+no-prepack": lambda: shared.run(None, feed)}, rounds)
 
 
 def rss_probe(bundle: Path, variant: str, experts: str, threads: int, separate_dir: Path) -> dict:

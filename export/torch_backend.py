@@ -2,9 +2,9 @@
 
 Same observation transforms, noise and stage boundaries as `kinrt_edge.runtime.Policy`, so the
 per-stage figures compare like with like. The denoising loop is the training code's Euler loop
-(`KinRTPolicy.velocity`, time conditioning recomputed each step) with top-1 dispatch: only the
-shared FFN and the chosen expert run, the work the exported expert graph does. (The training
-path `sample_actions` evaluates every expert with zero weights, which would flatter the bundle.)
+(`KinRTPolicy.velocity`, time conditioning recomputed each step) with the chosen expert called
+directly: 0.5 * shared(x) + 0.5 * expert(x), the work the exported expert graph does, without the
+training FFN's per-row dispatch bookkeeping (which only makes eager slower at batch 1).
 """
 
 from __future__ import annotations

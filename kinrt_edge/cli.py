@@ -340,6 +340,7 @@ def bench_cmd(
     work_dir: Optional[Path] = typer.Option(None, help="Keep made checkpoints/bundles here and reuse them (default: a temporary folder)."),
     full_depth: Optional[str] = typer.Option(None, help="Extrapolate to 'LAYERS,VIT_LAYERS' (default with --preset paper --layers: 18,27)."),
     probes: bool = typer.Option(True, help="Cold start and peak RSS in subprocesses (--no-probes skips them)."),
+    spin: bool = typer.Option(False, help="Idle worker threads spin (each library's default) instead of blocking (the runtime's default), for every backend."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the whole report (schema: kinrt_edge/bench/schema.py)."),
 ):
     """Side-by-side CPU latency of torch eager, ONNX Runtime fp32 and int8: stages, peak, RSS, fidelity."""
@@ -350,7 +351,7 @@ def bench_cmd(
     from kinrt_edge.bench import report as bench_report
     from kinrt_edge.bench import runner, sources as bench_sources
 
-    omp_wait_policy = runner.passive_thread_waits()  # before anything loads torch
+    omp_wait_policy = runner.thread_wait_policy(spin)  # before anything loads torch
     wanted = None
     if backends:
         wanted = [b.strip() for b in backends.split(",") if b.strip()]
@@ -371,7 +372,7 @@ def bench_cmd(
                                       progress=status.update)
         spec = runner.BenchSpec(paths=paths, threads=threads, iters=iters, warmup=warmup, fidelity_samples=fidelity_samples,
                                 steps=_bundle_steps(paths, steps), full_depth=depth, probes=probes,
-                                omp_wait_policy=omp_wait_policy)
+                                spinning=spin, omp_wait_policy=omp_wait_policy)
         result = runner.run(spec, progress=status.update)
     bench_report.print_report(result, Console())
     if json_out:

@@ -46,8 +46,8 @@ def session_options(threads: int | None, spinning: bool = False) -> ort.SessionO
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
     # Idle pool threads block instead of spinning: a robot computer shares its few cores with the
-    # control loop, cameras and CAN, and a pool thread that spins while its peer lost the core
-    # stalls every parallel op (BENCHMARKS.md: spinning off is the larger win there).
+    # control loop, cameras and CAN, and a spinning thread burns the cycles they need
+    # (BENCHMARKS.md: blocking is 5-10 % faster on a busy 2-core machine, equal on a quiet one).
     opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     return opts
 

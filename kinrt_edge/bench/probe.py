@@ -38,7 +38,7 @@ def current_rss_mb() -> float:
     raise RuntimeError("VmRSS not found in /proc/self/status (RSS needs Linux)")
 
 
-def probe_load(backend: str, path: str, threads: int, experts: str, steps: int) -> dict:
+def probe_load(backend: str, path: str, threads: int, experts: str, steps: int, spinning: bool = False) -> dict:
     """Import, load, first chunk, then every loaded expert twice (steady-state arenas); peak RSS."""
     t0 = time.perf_counter()
     if backend == "torch":
@@ -52,7 +52,7 @@ def probe_load(backend: str, path: str, threads: int, experts: str, steps: int) 
         policy = TorchPolicy(path, steps=steps, threads=threads)
         cameras, stats, count = policy.cfg.camera_names, policy.ckpt.state_stats, max(policy.cfg.num_experts, 1)
     else:
-        policy = Policy.load(path, threads=threads, experts=None if experts == "all" else [0])
+        policy = Policy.load(path, threads=threads, experts=None if experts == "all" else [0], spinning=spinning)
         cameras, stats, count = policy.manifest.camera_names, policy.state_stats, len(policy.loaded_experts)
     t2 = time.perf_counter()
     obs = observation(0, tuple(cameras), stats)
@@ -104,13 +104,14 @@ def main(argv: list[str] | None = None) -> None:
     load.add_argument("--threads", type=int, required=True)
     load.add_argument("--experts", choices=["one", "all"], default="all")
     load.add_argument("--steps", type=int, default=10)
+    load.add_argument("--spinning", action="store_true")
     sgemm = sub.add_parser("sgemm")
     sgemm.add_argument("--threads", type=int, required=True)
     sgemm.add_argument("--size", type=int, default=2048)
     sgemm.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
     if args.what == "load":
-        result = probe_load(args.backend, args.path, args.threads, args.experts, args.steps)
+        result = probe_load(args.backend, args.path, args.threads, args.experts, args.steps, args.spinning)
     else:
         result = probe_sgemm(args.threads, args.size, args.repeats)
     print(json.dumps(result))

@@ -47,25 +47,28 @@ class BenchSpec:
     sgemm_size: int = 2048
     full_depth: tuple[int, int] | None = None  # (MoT layers, ViT layers) to extrapolate to
     probes: bool = True  # subprocess figures (cold start, RSS); tests may turn them off for speed
-    omp_wait_policy: str = "default"  # what passive_thread_waits() returned
+    spinning: bool = False  # idle pool threads spin (each library's default) or block (the runtime's default)
+    omp_wait_policy: str = "default"  # what thread_wait_policy() returned
 
 
-def passive_thread_waits() -> str:
-    """Let torch's OpenMP threads wait passively, as the runtime's pool does (spinning off).
+def thread_wait_policy(spinning: bool) -> str:
+    """Give torch's OpenMP pool the same idle behaviour as the runtime's: blocking unless `spinning`.
 
-    libgomp's default spin-wait turns every small parallel op into a stall when the machine has
-    other work on its cores (measured: torch eager at 2 threads 40 ms passive vs 5 s spinning on
-    a busy 2-core VM), which would compare the runtime against a broken baseline. It must be set
-    before torch loads libgomp, so the bench command calls this first; an explicit
-    OMP_WAIT_POLICY is kept. Returns the policy in force for the report.
+    Idle threads spinning or blocking changes both backends a lot, in opposite directions on a
+    quiet and on a busy machine (BENCHMARKS.md), so the bench never compares one spinning
+    against one blocking: with `spinning` each library keeps its default (both spin when idle),
+    without it ORT's pool blocks (the runtime's default) and libgomp waits passively. libgomp
+    reads OMP_WAIT_POLICY once, when torch loads it, so the bench command calls this first; an
+    OMP_WAIT_POLICY set by the user is kept. Returns the policy in force, for the report.
     """
     if "torch" in sys.modules:  # too late: libgomp has read its environment
         return f"{os.environ.get('OMP_WAIT_POLICY', 'default')} (torch was loaded before the bench could set it)"
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    return os.environ["OMP_WAIT_POLICY"]
+    if not spinning:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    return os.environ.get("OMP_WAIT_POLICY", "default")
 
 
-def load_backend(name: str, path: Path, threads: int, steps: int):
+def load_backend(name: str, path: Path, threads: int, steps: int, spinning: bool = False):
     if name == "torch":
         try:
             from export.torch_backend import TorchPolicy
@@ -74,7 +77,7 @@ def load_backend(name: str, path: Path, threads: int, steps: int):
         return TorchPolicy(path, steps=steps, threads=threads)
     from kinrt_edge.runtime import Policy
 
-    return Policy.load(path, threads=threads)
+    return Policy.load(path, threads=threads, spinning=spinning)
 
 
 def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> dict:
@@ -82,7 +85,7 @@ def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> 
     if not names:
         raise ConfigError(f"no backend to run; choose from {list(BACKENDS)}")
     progress("loading the backends")
-    policies = {name: load_backend(name, spec.paths[name], spec.threads, spec.steps) for name in names}
+    policies = {name: load_backend(name, spec.paths[name], spec.threads, spec.steps, spec.spinning) for name in names}
     cfg, steps, cameras, state_stats, action_stats = _common_model(policies)  # refuse to compare different models
     obs = lambda i: observation(i, cameras, state_stats, spec.seed)
     load_average = os.getloadavg()
@@ -93,9 +96,9 @@ def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> 
     if spec.probes:
         for name in names:
             progress(f"cold start and peak RSS of {name} (subprocess)")
-            probes[name] = probe_load(name, spec.paths[name], spec.threads, "all", spec.steps)
+            probes[name] = probe_load(name, spec.paths[name], spec.threads, "all", spec.steps, spec.spinning)
         if "ort" in names:
-            probes["ort:one_expert"] = probe_load("ort", spec.paths["ort"], spec.threads, "one", spec.steps)
+            probes["ort:one_expert"] = probe_load("ort", spec.paths["ort"], spec.threads, "one", spec.steps, spec.spinning)
 
     progress(f"warm-up ({spec.warmup} rounds)")
     for i in range(spec.warmup):
@@ -128,7 +131,7 @@ def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> 
         "machine": {**machine_info(), "load_average": list(load_average), "load_average_end": list(os.getloadavg())},
         "settings": {"threads": spec.threads, "iters": spec.iters, "warmup": spec.warmup, "seed": spec.seed,
                      "fidelity_samples": max(spec.fidelity_samples, spec.iters), "steps": steps, "backends": names,
-                     "omp_wait_policy": spec.omp_wait_policy, "ort_spinning": False, **_torch_settings(names)},
+                     "omp_wait_policy": spec.omp_wait_policy, "ort_spinning": spec.spinning, **_torch_settings(names)},
         "model": {"config": cfg, "flops": {"prefix": prefix_f, "denoise_step": step_f,
                                            "counted": "analytic: matrix products only (kinrt_edge/bench/flops.py)"}},
         "sgemm_peak_gflops": peak,
@@ -239,8 +242,9 @@ def sgemm_peak(threads: int, size: int) -> dict:
     return _probe(["sgemm", "--threads", str(threads), "--size", str(size)], env)
 
 
-def probe_load(backend: str, path: Path, threads: int, experts: str, steps: int) -> dict:
-    return _probe(["load", backend, str(path), "--threads", str(threads), "--experts", experts, "--steps", str(steps)], dict(os.environ))
+def probe_load(backend: str, path: Path, threads: int, experts: str, steps: int, spinning: bool = False) -> dict:
+    args = ["load", backend, str(path), "--threads", str(threads), "--experts", experts, "--steps", str(steps)]
+    return _probe(args + (["--spinning"] if spinning else []), dict(os.environ))
 
 
 def _probe(args: list[str], env: dict) -> dict:
