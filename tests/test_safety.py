@@ -187,3 +187,16 @@ def test_bad_shapes_and_configs_get_clear_errors(layer, home):
         SafetyConfig(large_violation="ignore")
     with pytest.raises(SafetyError, match="workspace"):
         SafetyConfig(workspace_low=(0, 0, 0), workspace_high=(1, 1, 0))
+
+
+
+def test_an_infeasible_ik_projection_is_a_rejection_not_a_crash():
+    """PlaCo reports an infeasible QP as RuntimeError; the projection must turn it into "no safe target"."""
+    import numpy as np
+
+    from kinrt_edge.safety import SafetyLayer
+
+    layer = SafetyLayer(20.0)
+    unreachable = np.eye(4)
+    unreachable[:3, 3] = [10.0, 10.0, 10.0]  # 10 m away: no configuration reaches it without collisions
+    assert layer._solve_ik(np.zeros(14), np.stack([unreachable, unreachable]), None, True, 20) is None

@@ -47,7 +47,6 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-import placo
 
 from kinrt_edge.errors import SafetyError
 from kinrt_edge.ik import BimanualIK
@@ -311,7 +310,7 @@ class SafetyLayer:
         ik = self._ik_avoiding if avoid else self._ik
         try:
             return ik.solve(seed, dict(zip(SIDES, poses)), dt=dt, iterations=iterations)
-        except (placo.QPError, RuntimeError):
+        except RuntimeError:  # placo's QP failures arrive as RuntimeError (placo.QPError is no exception class)
             return None  # infeasible from here: the caller rejects
 
     def _vector(self, value, name: str) -> np.ndarray:
