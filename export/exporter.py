@@ -15,7 +15,6 @@ import warnings
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import onnx_ir as ir
 import onnxscript.optimizer
 import torch
@@ -24,7 +23,7 @@ from export.checkpoint import Checkpoint, load_checkpoint
 from export.graphs import ExpertGraph, FoldedFFN, PrefixGraph
 from export.parity import check_parity, parity_samples
 from export import bundle_writer
-from kinrt_edge.bundle import BUNDLE_VERSION, KIND, MANIFEST_NAME
+from kinrt_edge.bundle import BUNDLE_VERSION, KIND
 from kinrt_edge.errors import ExportError
 
 PREFIX_OUTPUTS = ["prefix_k", "prefix_v", "prefix_mask", "router_probs", "expert"]
@@ -131,19 +130,9 @@ def export_bundle(
             "checkpoint_extra": ckpt.extra,
         }
         bundle_writer.write_manifest(tmp, manifest)
-        _replace_dir(tmp, out_dir)
+        bundle_writer.replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
 
-
-def _replace_dir(new: Path, target: Path) -> None:
-    """Move a finished bundle into place; an existing one is removed only after the new one is there."""
-    if target.exists():
-        old = target.with_name(f".{target.name}.old-{np.random.randint(1 << 30)}")
-        target.rename(old)
-        new.rename(target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        new.rename(target)

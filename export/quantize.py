@@ -217,7 +217,7 @@ def quantize_bundle(
             )
         manifest["fidelity"] = {"reference": "fp32 bundle", "seed": 1, **figures}
         bundle_writer.write_manifest(tmp, manifest)
-        replace_dir(tmp, out_dir)
+        bundle_writer.replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -230,14 +230,3 @@ def _check_same_io(before: dict, after: dict) -> None:
         if (b["inputs"], b["outputs"]) != (a["inputs"], a["outputs"]):
             raise ExportError(f"internal: quantizing changed the {what} graph's inputs/outputs; the runtime contract would break")
 
-
-def replace_dir(new: Path, target: Path) -> None:
-    """Move a finished bundle into place; an existing one is removed only after the new one is there."""
-    if target.exists():
-        old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.old-"))
-        old.rmdir()
-        target.rename(old)
-        new.rename(target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        new.rename(target)

@@ -10,7 +10,6 @@ import time
 
 import can
 import pytest
-from can.interfaces import virtual
 
 from firmware_bridge.bus import MotorBus
 from firmware_bridge.motor_table import MotorTable
@@ -21,20 +20,9 @@ _channels = itertools.count()
 
 
 @pytest.fixture(autouse=True)
-def no_leaks():
-    """Fail a test that leaves a CAN bus or a thread open behind it."""
-    threads = set(threading.enumerate())
-    buses = {ch: len(queues) for ch, queues in virtual.channels.items()}
+def no_leaks(no_can_leaks):
+    """Every test here must close its buses and threads (fixture in tests/conftest.py)."""
     yield
-    deadline = time.monotonic() + 3.0
-    while True:
-        left_threads = [t.name for t in threading.enumerate() if t not in threads and t.is_alive()]
-        left_buses = {ch: len(q) - buses.get(ch, 0) for ch, q in virtual.channels.items() if len(q) > buses.get(ch, 0)}
-        if not left_threads and not left_buses:
-            return
-        if time.monotonic() > deadline:
-            pytest.fail(f"test left open: threads {left_threads}, virtual buses {left_buses}")
-        time.sleep(0.05)
 
 
 def fast_table(**bridge) -> MotorTable:
