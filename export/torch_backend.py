@@ -71,3 +71,8 @@ class TorchPolicy:
                    "denoise_per_step": ms(t3, t4) / self.steps, "postprocess": ms(t4, t5), "total": ms(t0, t5)}
         return PolicyOutput(actions=actions, normalized_actions=normalized, expert=chosen, router_probs=probs.numpy(),
                             timings_ms=timings)
+
+
+def torch_settings() -> dict:
+    """The torch build and thread count a benchmark ran with."""
+    return {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}

@@ -161,7 +161,10 @@ def _save_state(path: Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
-def train(data_dir: Path, labels_path: Path | None, output: Path, tc: TrainConfig, resume: bool = False, progress=None) -> Checkpoint:
+def train(data_dir: Path, labels_path: Path | None, output: Path, tc: TrainConfig, resume: bool = False, progress=None,
+          threads: int | None = None) -> Checkpoint:
+    if threads:
+        torch.set_num_threads(threads)
     if tc.routing not in ROUTINGS:
         raise KinRTError(f"--routing must be one of {ROUTINGS}, got {tc.routing!r}")
     if tc.routing == "kinrt" and labels_path is None:

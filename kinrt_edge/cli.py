@@ -228,13 +228,9 @@ def train_cmd(
     resume: bool = typer.Option(False, help="Continue from <output>.state if it exists."),
 ):
     """Train a KinRT policy (flow matching + supervised router + balanced sampling) on CPU."""
-    import torch
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from export.train import TrainConfig, train
-
-    if threads:
-        torch.set_num_threads(threads)
     tc = TrainConfig(preset=preset, routing=routing, steps=steps, batch_size=batch_size, lr=lr, alpha=alpha,
                      router_loss_coef=router_loss_coef, router_noise_std=router_noise, router_temperature=temperature, seed=seed)
     with Progress(TextColumn("[bold]train"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
@@ -248,7 +244,7 @@ def train_cmd(
             if not console.is_terminal and r["step"] % 50 == 0:  # logs to a file get a line now and then
                 console.print(f"step {r['step']}/{steps} {info} ({r['seconds']:.0f} s)")
 
-        ckpt = train(data, labels, output, tc, resume=resume, progress=show)
+        ckpt = train(data, labels, output, tc, resume=resume, progress=show, threads=threads)
     console.print(f"wrote {output} ({ckpt.extra['step']} steps, {routing} routing)")
 
 

@@ -177,9 +177,9 @@ def timed_rounds(policies: dict, obs, iters: int, progress) -> tuple[dict, dict,
 def _torch_settings(names: list[str]) -> dict:
     if "torch" not in names:
         return {}
-    import torch
+    from export.torch_backend import torch_settings  # torch lives on the training side only
 
-    return {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+    return torch_settings()
 
 
 def _common_model(policies: dict) -> tuple:
