@@ -139,7 +139,8 @@ def lr_at(step: int, tc: TrainConfig) -> float:
 def training_step(model: KinRTPolicy, obs: dict, actions: torch.Tensor, labels: torch.Tensor, tc: TrainConfig, gen: torch.Generator):
     """One loss evaluation. Returns (total, action loss, router loss, router accuracy)."""
     B = actions.shape[0]
-    t = torch.distributions.Beta(1.5, 1.0).sample((B,)) * 0.999 + 0.001
+    # t ~ Beta(1.5, 1) by inverse CDF (its CDF is t^1.5), from the run's generator so a batch's loss is reproducible.
+    t = torch.rand((B,), generator=gen) ** (1.0 / 1.5) * 0.999 + 0.001
     noise = torch.randn(actions.shape, generator=gen)
     routed = model.router is not None
     router_noise = torch.randn((B, model.cfg.num_experts), generator=gen) * tc.router_noise_std if routed else None
