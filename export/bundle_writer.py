@@ -8,6 +8,7 @@ protobuf). Tensors that are byte-identical in every expert graph go to one
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -122,6 +123,29 @@ def _json_default(x):
     if isinstance(x, np.ndarray):
         return x.tolist()
     raise TypeError(f"not JSON serializable: {type(x)}")
+
+
+def check_target(out_dir: Path, force: bool) -> None:
+    """Refuse to overwrite a folder unless asked (checked before any expensive work)."""
+    from kinrt_edge.errors import ExportError
+
+    if out_dir.exists() and not force:
+        raise ExportError(f"{out_dir} already exists; pass --force to replace it (the old bundle is kept until the new one is complete)")
+
+
+@contextlib.contextmanager
+def staged_bundle(out_dir: Path):
+    """A temporary folder beside ``out_dir`` to build a bundle in: moved into place when the block
+    succeeds, removed when it fails, so a failed export never leaves a half-written bundle behind."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
+    tmp.chmod(0o755)
+    try:
+        yield tmp
+        replace_dir(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def replace_dir(new: Path, target: Path) -> None:

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
-import shutil
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Callable
@@ -79,8 +77,7 @@ def export_bundle(
         )
     if steps < 1:
         raise ExportError(f"--steps must be >= 1, got {steps}")
-    if out_dir.exists() and not force:
-        raise ExportError(f"{out_dir} already exists; pass --force to replace it (the old bundle is kept until the new one is complete)")
+    bundle_writer.check_target(out_dir, force)
 
     samples = parity_samples(ckpt, parity_count, seed)
     prefix_inputs = list(samples[0].graph_inputs)
@@ -96,10 +93,7 @@ def export_bundle(
     expert_ir = _to_ir(expert_graph, (noise, k, v, mask), EXPERT_INPUTS, ["actions"])
     expert_irs = [expert_ir] + [_swap_expert_weights(expert_ir, expert_graph, e) for e in range(1, max(cfg.num_experts, 1))]
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
-    tmp.chmod(0o755)
-    try:
+    with bundle_writer.staged_bundle(out_dir) as tmp:
         graphs = {"prefix": {"file": "prefix.onnx", **bundle_writer.io_spec(prefix_ir)},
                   "experts": [{"file": f"expert_{e}.onnx", **bundle_writer.io_spec(m)} for e, m in enumerate(expert_irs)]}
         bundle_writer.write_graph(prefix_ir, tmp, "prefix")
@@ -130,9 +124,5 @@ def export_bundle(
             "checkpoint_extra": ckpt.extra,
         }
         bundle_writer.write_manifest(tmp, manifest)
-        bundle_writer.replace_dir(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return manifest
 

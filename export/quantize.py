@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
-import shutil
 import tempfile
 from pathlib import Path
 from typing import Callable
@@ -168,12 +167,8 @@ def quantize_bundle(
     out_dir = Path(out_dir)
     if source.quantization:
         raise ExportError(f"{src} is already quantized ({source.quantization}); quantize the fp32 bundle it came from")
-    if out_dir.exists() and not force:
-        raise ExportError(f"{out_dir} already exists; pass --force to replace it (the old bundle is kept until the new one is complete)")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.tmp-"))
-    tmp.chmod(0o755)
-    try:
+    bundle_writer.check_target(out_dir, force)
+    with bundle_writer.staged_bundle(out_dir) as tmp:
         with tempfile.TemporaryDirectory(dir=tmp.parent, prefix=f".{out_dir.name}.work-") as work:
             D = source.action_dim
             progress("quantizing the prefix graph")
@@ -217,10 +212,6 @@ def quantize_bundle(
             )
         manifest["fidelity"] = {"reference": "fp32 bundle", "seed": 1, **figures}
         bundle_writer.write_manifest(tmp, manifest)
-        bundle_writer.replace_dir(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return manifest
 
 
