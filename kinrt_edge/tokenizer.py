@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -66,8 +67,12 @@ class Tokenizer:
             raise ObservationError(f"unknown tokenizer {spec!r}; this kinrt-edge has {TYPE!r}")
         return cls(tuple(spec["words"]))
 
+    @cached_property
+    def _index(self) -> dict[str, int]:  # built once, not per prompt (tokenize runs every chunk)
+        return {w: WORD_OFFSET + i for i, w in enumerate(self.words)}
+
     def encode_text(self, text: str) -> list[int]:
-        index = {w: WORD_OFFSET + i for i, w in enumerate(self.words)}
+        index = self._index
         ids: list[int] = []
         for piece in _WORD.findall(text.lower().replace("_", " ")):
             ids += [index[piece]] if piece in index else [BYTE_OFFSET + b for b in piece.encode("utf-8")]
