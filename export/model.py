@@ -391,3 +391,39 @@ def init_weights(model: nn.Module, seed: int) -> None:
                 p.copy_(torch.randn(p.shape, generator=gen) * 0.02)
             else:  # norm weights / positions
                 p.copy_(torch.randn(p.shape, generator=gen) * 0.1)
+
+
+def init_for_training(model: KinRTPolicy, seed: int) -> None:
+    """The init training starts from (DiT / GPT-2 habits), not the export tests' deliberately rough one.
+
+    Linear and conv weights ~ N(0, fan_in^-1), residual output projections scaled by 1/sqrt(2 * depth),
+    biases zero, norms the identity, and adaLN-Zero: every AdaRMS modulation starts at zero, so each
+    action-expert layer begins as the identity and the chunk head as a plain linear readout.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    depth = max(model.cfg.depth, model.cfg.vit_depth)
+    residual_out = [p for layer in model.vision.layers for p in (layer.out.weight, layer.fc2.weight)]
+    residual_out += [layer.attn.o.weight for layer in [*model.prefix_layers, *model.expert_layers]]
+    residual_out += [layer.mlp.down.weight for layer in model.prefix_layers]
+    residual_out += [ffn.down.weight for layer in model.expert_layers for ffn in [layer.ffn.shared, *layer.ffn.experts]]
+    residual_out = {id(p) for p in residual_out}
+    with torch.no_grad():
+        for module in model.modules():
+            if isinstance(module, (nn.Linear, nn.Conv2d)):
+                w = module.weight
+                std = w[0].numel() ** -0.5 * ((2 * depth) ** -0.5 if id(w) in residual_out else 1.0)
+                w.copy_(torch.randn(w.shape, generator=gen) * std)
+                if module.bias is not None:
+                    module.bias.zero_()
+            elif isinstance(module, nn.LayerNorm):
+                module.weight.fill_(1.0)
+                module.bias.zero_()
+            elif isinstance(module, RMSNorm):
+                module.weight.zero_()  # scale 1 + w
+            elif isinstance(module, nn.Embedding):
+                module.weight.copy_(torch.randn(module.weight.shape, generator=gen) * module.weight.shape[1] ** -0.5)
+        for module in model.modules():
+            if isinstance(module, AdaRMSNorm):
+                module.dense.weight.zero_()
+                module.dense.bias.zero_()
+        model.vision.positions.copy_(torch.randn(model.vision.positions.shape, generator=gen) * 0.02)

@@ -25,10 +25,11 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from export.checkpoint import Checkpoint, save_checkpoint
 from export.config import preset
-from export.model import KinRTPolicy, init_weights
+from export.model import KinRTPolicy, init_for_training
 from export.sampling import BalancedSampler
 from kinrt_edge import joints, tokenizer
 from kinrt_edge.dataset import DemoDataset, action_chunks
@@ -44,7 +45,7 @@ class TrainConfig:
     routing: str = "kinrt"            # kinrt (supervised router) | implicit | dense
     steps: int = 3000
     batch_size: int = 32
-    lr: float = 3e-4
+    lr: float = 1.5e-3                # 1,000-step trials (RESULTS.md): 2e-3 > 1e-3 > 5e-4; a notch lower for long runs
     warmup: int = 100
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
@@ -52,6 +53,7 @@ class TrainConfig:
     alpha: float = 0.5                # balanced sampling (0 = empirical, 1 = uniform over archetypes)
     router_noise_std: float = 1.0     # exploration noise on the router logits, training only
     router_temperature: float = 1.0
+    ema_decay: float = 0.999          # the checkpoint holds an EMA of the weights (0 = the raw weights)
     seed: int = 0
     save_every: int = 500
 
@@ -177,12 +179,15 @@ def train(data_dir: Path, labels_path: Path | None, output: Path, tc: TrainConfi
     cfg = preset(tc.preset, **overrides)
     data = load_training_data(data_dir, labels_path, cfg, cfg.horizon)
     model = KinRTPolicy(cfg)
-    init_weights(model, tc.seed)
+    init_for_training(model, tc.seed)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     # Balanced by archetype for KinRT; the baselines see the data as it is.
     sampler = BalancedSampler(data.labels, alpha=tc.alpha if tc.routing == "kinrt" else 0.0, seed=tc.seed)
     gen = torch.Generator().manual_seed(tc.seed)
+    # Flow-matching samples from the EMA weights are smoother than from the last step's (the raw
+    # weights jitter with the lr); the first update copies the weights, so a resumed run needs no warmup.
+    ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(tc.ema_decay), use_buffers=True) if tc.ema_decay > 0 else None
     state_path = output.with_name(output.name + ".state")
     start, history = 0, []
     if resume and state_path.is_file():
@@ -193,14 +198,22 @@ def train(data_dir: Path, labels_path: Path | None, output: Path, tc: TrainConfi
         gen.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         start, history = state["step"], state["history"]
+        if ema is not None and "ema" in state:  # a state from before EMA: the EMA starts at the resumed weights
+            ema.load_state_dict(state["ema"])
 
     def checkpoint(step: int) -> Checkpoint:
         model.eval()
         extra = {"train": asdict(tc), "step": step, "history": history[-50:], "num_frames": int(len(data.labels))}
-        ckpt = Checkpoint(model=model, state_stats=data.state_stats, action_stats=data.action_stats, extra=extra)
+        if ema is not None:
+            extra["ema_updates"] = int(ema.n_averaged)
+        weights = ema.module if ema is not None and ema.n_averaged > 0 else model
+        ckpt = Checkpoint(model=weights, state_stats=data.state_stats, action_stats=data.action_stats, extra=extra)
         save_checkpoint(ckpt, output)
-        _save_state(state_path, {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "sampler": sampler.state_dict(),
-                                 "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "step": step, "history": history})
+        state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "sampler": sampler.state_dict(),
+                 "generator": gen.get_state(), "torch_rng": torch.get_rng_state(), "step": step, "history": history}
+        if ema is not None:
+            state["ema"] = ema.state_dict()
+        _save_state(state_path, state)
         model.train()
         return ckpt
 
@@ -215,6 +228,8 @@ def train(data_dir: Path, labels_path: Path | None, output: Path, tc: TrainConfi
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
         optimizer.step()
+        if ema is not None:
+            ema.update_parameters(model)
         record = {"step": step + 1, "loss": loss.item(), "action_loss": action_loss.item(), "router_loss": router_loss.item(),
                   "router_acc": accuracy, "seconds": time.perf_counter() - t0}
         history.append(record)

@@ -218,11 +218,12 @@ def train_cmd(
     routing: str = typer.Option("kinrt", help="kinrt (supervised router), implicit (action loss only) or dense (no experts)."),
     steps: int = typer.Option(3000, min=1, help="Optimizer steps."),
     batch_size: int = typer.Option(32, min=1),
-    lr: float = typer.Option(3e-4),
+    lr: float = typer.Option(1.5e-3, help="Peak learning rate (linear warmup, cosine decay to 10 %)."),
     alpha: float = typer.Option(0.5, help="Balanced sampling coefficient (kinrt routing only)."),
     router_loss_coef: float = typer.Option(0.05, help="Weight of the supervised router cross-entropy."),
     router_noise: float = typer.Option(1.0, help="Std of the exploration noise on router logits (training only)."),
     temperature: float = typer.Option(1.0, help="Router softmax temperature."),
+    ema_decay: float = typer.Option(0.999, min=0.0, max=0.99999, help="The checkpoint holds this EMA of the weights (0: the raw weights)."),
     seed: int = typer.Option(0),
     threads: Optional[int] = typer.Option(None, help="torch threads (default: all cores)."),
     resume: bool = typer.Option(False, help="Continue from <output>.state if it exists."),
@@ -232,7 +233,8 @@ def train_cmd(
 
     from export.train import TrainConfig, train
     tc = TrainConfig(preset=preset, routing=routing, steps=steps, batch_size=batch_size, lr=lr, alpha=alpha,
-                     router_loss_coef=router_loss_coef, router_noise_std=router_noise, router_temperature=temperature, seed=seed)
+                     router_loss_coef=router_loss_coef, router_noise_std=router_noise, router_temperature=temperature,
+                     ema_decay=ema_decay, seed=seed)
     with Progress(TextColumn("[bold]train"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TextColumn("{task.fields[info]}"), TimeRemainingColumn(), console=console) as bar:
         job = bar.add_task("train", total=steps, info="loading data")

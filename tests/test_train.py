@@ -106,3 +106,39 @@ def test_train_is_deterministic_and_resumable(dataset, tmp_path):
 def test_dense_baseline_has_no_router(dataset, tmp_path):
     ckpt = train(dataset, None, tmp_path / "d.pt", TrainConfig(preset="tiny", routing="dense", steps=1, batch_size=2))
     assert ckpt.model.router is None and ckpt.config.num_experts == 0
+
+
+def test_training_init_starts_every_action_expert_layer_as_the_identity():
+    """adaLN-Zero: all modulations start at zero, so each expert layer passes its input through unchanged."""
+    from export.config import preset
+    from export.model import KinRTPolicy, init_for_training
+
+    model = KinRTPolicy(preset("tiny"))
+    init_for_training(model, seed=0)
+    B, H, P = 2, model.cfg.horizon, 5
+    layer_mods, final_mod = model.modulations(torch.rand(B))
+    assert torch.count_nonzero(layer_mods) == 0 and torch.count_nonzero(final_mod) == 0
+    h = torch.randn(B, H, model.cfg.expert_width)
+    kv = torch.randn(B, model.cfg.num_kv_heads, P, model.cfg.head_dim)
+    positions, allowed = model.suffix_geometry(torch.ones(B, P, dtype=torch.bool))
+    weights = torch.nn.functional.one_hot(torch.tensor([0, 3]), model.cfg.num_experts).float()
+    for i, layer in enumerate(model.expert_layers):
+        out = layer(h, positions, kv, kv, allowed, layer_mods[:, i], model.moe_ffns(weights)[i])
+        torch.testing.assert_close(out, h)
+
+
+def test_checkpoint_holds_the_ema_of_the_weights_and_training_itself_is_unchanged(dataset, tmp_path):
+    # warmup > steps: the lr of step i does not depend on the run's length, so runs of 1 and 2 steps share step 1.
+    base = dict(preset="tiny", batch_size=4, warmup=10, router_noise_std=0.0)
+    w1 = train(dataset, dataset / "labels.npz", tmp_path / "w1.pt", TrainConfig(**base, steps=1, ema_decay=0.0)).model.state_dict()
+    w2 = train(dataset, dataset / "labels.npz", tmp_path / "w2.pt", TrainConfig(**base, steps=2, ema_decay=0.0)).model.state_dict()
+    ema = train(dataset, dataset / "labels.npz", tmp_path / "e.pt", TrainConfig(**base, steps=2, ema_decay=0.25))
+    raw = torch.load(tmp_path / "e.pt.state", weights_only=True)["model"]
+    assert ema.extra["ema_updates"] == 2
+    changed = 0
+    for name, w in w2.items():
+        torch.testing.assert_close(raw[name], w)  # the EMA only reads the weights
+        # First update copies step 1's weights, the second blends: 0.25 * w1 + 0.75 * w2.
+        torch.testing.assert_close(ema.model.state_dict()[name], 0.25 * w1[name] + 0.75 * w)
+        changed += not torch.equal(w1[name], w)
+    assert changed > 0
