@@ -6,7 +6,8 @@ The paper's recipe at a size this machine allows:
     stop-gradient of the pooled prefix; exploration noise on the logits and a softmax temperature;
   * alpha-balanced sampling with replacement (alpha = 0.5: weight n_y^-alpha);
   * baselines with the same budget: ``dense`` (no routed experts) and ``implicit`` (router trained only
-    through the action loss, straight-through top-1).
+    through the action loss, straight-through top-1);
+  * a training init with adaLN-Zero (`init_for_training`) and an EMA of the weights in the checkpoint.
 
 Everything the model sees is precomputed once: frames are stored at the model's resolution by
 `collect`, prompts are tokenized per frame, chunks normalized. Training is deterministic for a
@@ -43,7 +44,7 @@ ROUTINGS = ("kinrt", "implicit", "dense")
 class TrainConfig:
     preset: str = "demo"
     routing: str = "kinrt"            # kinrt (supervised router) | implicit | dense
-    steps: int = 3000
+    steps: int = 9000                 # about an hour on one core of this machine (RESULTS.md)
     batch_size: int = 32
     lr: float = 1.5e-3                # 1,000-step trials (RESULTS.md): 2e-3 > 1e-3 > 5e-4; a notch lower for long runs
     warmup: int = 100

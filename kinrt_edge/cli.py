@@ -216,7 +216,7 @@ def train_cmd(
     preset: str = typer.Option("demo", help="Model preset."),
     output: Path = typer.Option(Path("ckpt.pt"), "-o", "--output", help="Checkpoint to write (plus <output>.state to resume)."),
     routing: str = typer.Option("kinrt", help="kinrt (supervised router), implicit (action loss only) or dense (no experts)."),
-    steps: int = typer.Option(3000, min=1, help="Optimizer steps."),
+    steps: int = typer.Option(9000, min=1, help="Optimizer steps (9,000: about an hour on one core here)."),
     batch_size: int = typer.Option(32, min=1),
     lr: float = typer.Option(1.5e-3, help="Peak learning rate (linear warmup, cosine decay to 10 %)."),
     alpha: float = typer.Option(0.5, help="Balanced sampling coefficient (kinrt routing only)."),
