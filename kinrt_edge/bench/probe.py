@@ -21,21 +21,22 @@ import time
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def peak_rss_mb() -> float:
-    """VmHWM: the process's peak resident set (Linux)."""
+def _status_mb(field: str) -> float:
+    """One kB field of /proc/self/status, in MB (Linux)."""
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmHWM:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024.0
-    raise RuntimeError("VmHWM not found in /proc/self/status (peak RSS needs Linux)")
+    raise RuntimeError(f"{field} not found in /proc/self/status (RSS needs Linux)")
+
+
+def peak_rss_mb() -> float:
+    """VmHWM: the process's peak resident set."""
+    return _status_mb("VmHWM")
 
 
 def current_rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    raise RuntimeError("VmRSS not found in /proc/self/status (RSS needs Linux)")
+    return _status_mb("VmRSS")
 
 
 def probe_load(backend: str, path: str, threads: int, experts: str, steps: int, spinning: bool = False) -> dict:
