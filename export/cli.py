@@ -147,7 +147,7 @@ def train_cmd(
         job = bar.add_task("train", total=steps, info="loading data")
 
         def show(r):
-            acc = "" if r["router_acc"] != r["router_acc"] else f" router acc {r['router_acc']:.2f}"
+            acc = "" if r["router_acc"] is None else f" router acc {r['router_acc']:.2f}"
             info = f"loss {r['loss']:.3f} (action {r['action_loss']:.3f}, router {r['router_loss']:.3f}){acc}"
             bar.update(job, completed=r["step"], info=info)
             if not console.is_terminal and r["step"] % 50 == 0:  # logs to a file get a line now and then

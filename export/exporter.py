@@ -128,6 +128,8 @@ def export_bundle(
             weight_sharing=sharing,
             parity={**report.to_dict(), "tolerance": tolerance, "seed": seed},
             checkpoint_extra=ckpt.extra,
+            # the prompts `train` saw per task, so the runtime prompts each task the same way; None when unknown
+            task_prompts=ckpt.extra.get("task_prompts"),
         )
         manifest = write_manifest(tmp, manifest)
     return replace(manifest, root=out_dir)

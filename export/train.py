@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from kinrt_edge.core import joints, tokenizer
 from kinrt_edge.core.config import ROUTINGS, preset
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.fsio import atomic_write
+from kinrt_edge.core.text import shorten
 from kinrt_edge.core.transforms import NormStats, ObservationTransform, StateMode, relative_to_state, scale_images
 from kinrt_edge.data.archetypes import load_labels
 from kinrt_edge.data.dataset import DemoDataset, action_chunks
@@ -69,6 +71,27 @@ class TrainingData:
     labels: np.ndarray  # (N,) int64 archetype ids
     task_index: np.ndarray  # (N,)
     transform: ObservationTransform  # the runtime's transforms, with this data's norm stats
+    task_prompts: dict[str, str]  # task -> the prompt its episodes were recorded with (the checkpoint and bundle keep it)
+
+
+def dataset_prompts(dataset: DemoDataset) -> dict[str, str]:
+    """Each task's prompt: the one most of its episodes carry (a dataset may mix paraphrases; ties: the first seen)."""
+    counts: dict[str, Counter] = {}
+    for e in dataset.episodes:
+        counts.setdefault(e.task, Counter())[e.prompt] += 1
+    return {task: c.most_common(1)[0][0] for task, c in counts.items()}
+
+
+def check_prompts_fit(dataset: DemoDataset, data_dir: Path, cfg) -> None:
+    """Refuse, before anything loads, a dataset with a prompt the model's max_tokens cannot take (template and state included)."""
+    needs = {p: tokenizer.DEFAULT.length(p, cfg.prompt_state_tokens) for p in {e.prompt for e in dataset.episodes}}
+    too_long = sorted((n, p) for p, n in needs.items() if n > cfg.max_tokens)
+    if too_long:
+        n, prompt = too_long[-1]
+        raise KinRTError(
+            f"{data_dir}: {len(too_long)} prompt(s) do not fit the preset's max_tokens {cfg.max_tokens}; the longest, "
+            f"{shorten(prompt)!r}, needs {n} tokens with the template and state. Shorten the prompts or train a preset with more max_tokens"
+        )
 
 
 def load_training_data(data_dir: Path, labels_path: Path | None, cfg, horizon: int) -> TrainingData:
@@ -78,6 +101,7 @@ def load_training_data(data_dir: Path, labels_path: Path | None, cfg, horizon: i
             f"{data_dir} was recorded at {dataset.meta.image_size} px but preset needs {cfg.image_size} px; "
             f"re-collect with --image-size {cfg.image_size}"
         )
+    check_prompts_fit(dataset, data_dir, cfg)
     images, states, chunks, prompts = [], [], [], []
     for _, ep in dataset.iter_episodes():
         images.append(np.stack([ep.images[c] for c in cfg.camera_names], 1))  # (T, C, S, S, 3)
@@ -108,6 +132,7 @@ def load_training_data(data_dir: Path, labels_path: Path | None, cfg, horizon: i
         labels=label_ids,
         task_index=table["task_index"],
         transform=transform,
+        task_prompts=dataset_prompts(dataset),
     )
 
 
@@ -192,6 +217,7 @@ def train(
     def checkpoint(step: int) -> Checkpoint:
         model.eval()
         extra = {"train": asdict(tc), "step": step, "history": history[-50:], "num_frames": int(len(data.labels))}
+        extra["task_prompts"] = data.task_prompts  # the exporter copies it into the manifest: run/eval prompt with these
         if ema is not None:
             extra["ema_updates"] = int(ema.n_averaged)
         weights = ema.module if ema is not None and ema.n_averaged > 0 else model
@@ -236,7 +262,7 @@ def train(
             "loss": loss.item(),
             "action_loss": action_loss.item(),
             "router_loss": router_loss.item(),
-            "router_acc": accuracy,
+            "router_acc": None if math.isnan(accuracy) else accuracy,  # no router (dense): None, as JSON allows
             "seconds": time.perf_counter() - t0,
         }
         history.append(record)

@@ -10,7 +10,9 @@ virtual``). RobStride, the DIYRobot's arms: ``robstride`` (its 29-bit protocol, 
 functions), ``robstride_motor`` (its ``MotorProtocol``), ``robstride_at`` (its serial USB-CAN
 "AT" adapter as the python-can interface ``robstride_at``) and ``virtual_robstride``
 (simulated RobStride motors). A table's ``family = "robstride"`` motors are driven by the
-same bus, over any python-can interface.
+same bus, over any python-can interface. ``virtual_robot`` builds the virtual motors of every
+family a table names (``--robot virtual``), its ``robstride_at`` channels over a ``serial_cable``
+(a pty null-modem link) so the AT bytes are exercised too.
 """
 
 import importlib
@@ -35,6 +37,8 @@ _EXPORTS = {
     "VirtualFirmware": "virtual_firmware",
     "RobStrideATBus": "robstride_at",
     "VirtualRobstride": "virtual_robstride",
+    "VirtualRobot": "virtual_robot",
+    "SerialCable": "serial_cable",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -16,6 +16,9 @@ soft limits, rate limit or gains: no frame outside limits leaves the bridge,
 whatever the caller passes. Cycles are paced to at most one per
 ``period_s``, so the per-cycle rate limit is also a bound in wall time.
 The motors' own timeout (set at open) disables them if the host stops sending.
+A motor whose table ``role`` is "held" (the DIYRobot's base wheels and lift during arm
+tasks) is set up, watched, faulted, parked and disabled like the others, but its setpoint
+is the pose measured at enable, whatever target the caller passes for it.
 """
 
 from __future__ import annotations
@@ -127,6 +130,7 @@ class MotorBus:
         self._kp = np.array([x.kp for x in m])
         self._kd = np.array([x.kd for x in m])
         self._scale = np.array([x.scale for x in m])
+        self._held = np.array([x.role == "held" for x in m])  # held still at their pose at enable, whatever the target
         n = len(m)
         self.phase = Phase.CLOSED
         self.trip: Trip | None = None
@@ -142,6 +146,7 @@ class MotorBus:
         self.frames_sent = 0
         self.error_frames = 0
         self.dry_run_frames: dict[str, Frame] = {}  # the frames a dry run would have sent last cycle
+        self.warnings: list[str] = []  # what a dry run found but did not refuse (an uncalibrated table)
         tolerated = (self.settings.max_missed_replies + 1) * period_s + self.reply_timeout_s
         max_age_s = max(self.settings.max_feedback_age_ms * 1e-3, tolerated)
         self.watchdog = Watchdog(self.motors, self.settings, self.labels, time.monotonic(), max_age_s)
@@ -252,6 +257,12 @@ class MotorBus:
         if self.phase is not Phase.OPEN:
             raise BridgeError(f"enable() needs an open bus, this one is {self.phase.value}")
         try:
+            if self.uncalibrated and not self.dry_run:  # placeholder zeros: a joint could be anywhere, never enable
+                raise MotorSetupError(
+                    f"{self.table.source} needs a calibration before its motors may be enabled (its zero offsets are placeholders) "
+                    "and none is applied: make one with kinrt-edge calibrate --robot ROBOT --motors TABLE -o FILE, then run with "
+                    "--calibration FILE (a dry run works without one)"
+                )
             if self.dry_run:  # read the state, change nothing
                 self._feedback_round(lambda i: self._proto[i].request_state(self.motors[i]), "state refresh")
             else:
@@ -260,7 +271,7 @@ class MotorBus:
             faulted = [f"{self.labels[i]} ({s.name})" for i, s in enumerate(self.states) if s.is_fault]
             if faulted:
                 raise MotorSetupError(f"motors in a fault: {', '.join(faulted)}; let them cool, check supply and load, then retry")
-            self._check_inside_limits()
+            self._check_inside_limits(warn_only=self.dry_run and self.uncalibrated)
             if self.dry_run:
                 self.setpoints = self.positions.copy()
                 self.phase = Phase.DRY_RUN
@@ -275,6 +286,7 @@ class MotorBus:
             self._cycle(np.clip(self.positions, self._lower, self._upper), zeros, zeros, self._kd, track=False)
             self._check_inside_limits()
             self.setpoints = np.clip(self.positions, self._lower, self._upper)
+            self._rest = np.where(self._held, self.setpoints, self._rest)  # parking leaves a held motor where it is held
             ramp = max(1, math.ceil(self.settings.enable_ramp_s / self.period_s))
             for k in range(1, ramp + 1):
                 self._cycle(self.setpoints, zeros, self._kp * (k / ramp), self._kd, track=False)
@@ -285,12 +297,30 @@ class MotorBus:
             raise
         return self.state()
 
-    def _check_inside_limits(self) -> None:
+    @property
+    def uncalibrated(self) -> bool:
+        """The table needs a calibration and has none applied: its joint positions are not to be trusted."""
+        return self.table.calibration_required and self.table.calibration is None
+
+    def read_passive(self) -> dict[str, float]:
+        """Raw motor positions (motor rad, by joint) of an open, never-enabled bus, for calibration: one state request
+        per motor (a RobStride stop, a Damiao register refresh), no limit check; raises naming a silent motor."""
+        if self.phase is not Phase.OPEN:
+            raise BridgeError(f"read_passive() needs an open bus that was never enabled, this one is {self.phase.value}")
+        self._pace()
+        self._feedback_round(lambda i: self._proto[i].request_state(self.motors[i]), "state request")
+        return {m.joint: m.to_motor(q) for m, q in zip(self.motors, self.positions)}
+
+    def _check_inside_limits(self, warn_only: bool = False) -> None:
         outside = [
             f"{self.labels[i]} at {q:.3f} (soft limits [{self._lower[i]:g}, {self._upper[i]:g}])"
             for i, q in enumerate(self.positions)
             if not self._lower[i] <= q <= self._upper[i]
         ]
+        if outside and warn_only:  # a dry run of an uncalibrated table: report, there is nothing to enable
+            self.warnings.append(f"uncalibrated joints outside their soft limits: {'; '.join(outside)}")
+            log.warning("%s", self.warnings[-1])
+            return
         if outside:
             raise MotorSetupError(
                 f"joints outside their soft limits: {'; '.join(outside)}. The motors stay disabled: move the joints inside "
@@ -340,6 +370,10 @@ class MotorBus:
                 f"expected {len(self.joints)} joint targets in the table's order ({', '.join(self.joints)}), got shape {t.shape}"
             )
         why: list[tuple[str, str]] = []
+        # A held motor's setpoint is fixed at enable (its own kp/kd: a position hold, or with kp = 0 zero speed).
+        ignored = self._held & ~(t == self.setpoints)
+        t[self._held] = self.setpoints[self._held]
+        why += [(self.joints[i], "held motor: target ignored") for i in np.flatnonzero(ignored)]
         bad = ~np.isfinite(t)
         t[bad] = self.setpoints[bad]
         why += [(self.joints[i], "not finite: held") for i in np.flatnonzero(bad)]

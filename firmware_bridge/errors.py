@@ -3,6 +3,7 @@
     BridgeError                     every failure the bridge raises on purpose
     ├── ProtocolError               a frame its motor protocol (Damiao, RobStride) does not allow
     ├── MotorTableError             the motor table file is invalid; the message names the field
+    │   └── CalibrationError        a calibration file or recording is refused; the message names file, joint, field
     ├── MotorSetupError             start-up refused: a motor is misconfigured or outside its limits
     │   └── MotorSilentError        a motor did not answer; the message names it
     └── SafeStateError              the watchdog tripped and put the robot in its safe state (``.trip``)
@@ -24,6 +25,10 @@ class ProtocolError(BridgeError):
 
 
 class MotorTableError(BridgeError):
+    pass
+
+
+class CalibrationError(MotorTableError):
     pass
 
 

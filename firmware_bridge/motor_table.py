@@ -6,12 +6,14 @@ shutdown settings), optional ``[models.NAME]`` mapping ranges, optional
 ``[channels.NAME]`` (the python-can ``interface`` and ``device`` of the channel a
 motor's ``channel`` names; either left out falls back to the bus's interface and to
 the channel's name as its device), and one
-``[[motor]]`` per joint in the robot's joint order. A motor's ``family`` ("damiao", the
+``[[motor]]`` per joint in the robot's joint order. A motor's ``role`` ("joint", the default, or
+"held": not driven by the caller, held still at its pose at enable; see ``ROLES``). A motor's ``family`` ("damiao", the
 default, or "robstride") picks the protocol the bus speaks to it and the models its
 ``model`` names (``FAMILY_MODELS``; mapping ranges belong to the model). A RobStride motor
 needs no ``master_id`` (it replies to the host id) but must give its motor-side
 protections ``limit_spd`` (rad/s), ``limit_cur`` (A), ``limit_torque`` (Nm), written and
-read back at start. It is validated on load;
+read back at start. ``[calibration] required = true`` says the table's zeros are placeholders: the bus
+enables it only once a calibration (``firmware_bridge.calibration``) is applied. It is validated on load;
 a wrong file raises one ``MotorTableError`` naming the file, the entry and
 the field.
 
@@ -49,6 +51,10 @@ MOTOR_MODELS: dict[str, MappingRanges] = {
 # Each family's models; a motor's ``family`` (default "damiao") picks which protocol the bus speaks to it.
 # RobStride ranges also carry kp/kd (the motor model maps its gains too); its motors are never read back.
 FAMILY_MODELS: dict[str, dict[str, MappingRanges | RobstrideRanges]] = {"damiao": MOTOR_MODELS, "robstride": dict(ROBSTRIDE_MODELS)}
+# A "joint" follows the caller's targets; a "held" motor (a base wheel, a lift during arm tasks) is set up,
+# watched and shut down like any other but its setpoint is fixed: its measured pose at enable, zero velocity,
+# its own kp/kd (kp = 0 holds only zero speed: the MIT velocity-damping hold of a wheel).
+ROLES = ("joint", "held")
 # The motor-side protections a RobStride motor is given at start (parameters, written and read back).
 ROBSTRIDE_LIMITS = ("limit_spd", "limit_cur", "limit_torque")  # rad/s, A, Nm (motor side)
 
@@ -74,6 +80,7 @@ class JointMotor:
     park_tolerance: float  # motor rad; parked when |measured - rest| is within this
     family: str = "damiao"  # the motor family (its protocol); see ``FAMILY_MODELS``
     motor_limits: tuple[tuple[str, float], ...] = ()  # RobStride: (limit_spd, limit_cur, limit_torque) pairs
+    role: str = "joint"  # "joint": driven by the caller's targets; "held": held still at its pose at enable (``ROLES``)
 
     def to_motor(self, q: float) -> float:
         return self.direction * self.scale * q + self.zero_offset
@@ -124,10 +131,17 @@ class MotorTable:
     bridge: BridgeSettings
     source: str
     channels: tuple[ChannelSpec, ...] = ()  # the declared [channels.NAME] tables
+    calibration_required: bool = False  # [calibration] required: no enable until a calibration is applied
+    calibration: str | None = None  # the calibration file applied (firmware_bridge.calibration), None: none
 
     @property
     def joints(self) -> tuple[str, ...]:
         return tuple(m.joint for m in self.motors)
+
+    @property
+    def policy_joints(self) -> tuple[str, ...]:
+        """The joints a caller drives (role "joint"), in table order; held motors are not among them."""
+        return tuple(m.joint for m in self.motors if m.role == "joint")
 
     @property
     def channel_names(self) -> tuple[str, ...]:
@@ -184,6 +198,7 @@ class MotorTable:
 _BUS_FIELDS = {"bitrate": 1_000_000, "motor_timeout_ms": 100.0}
 _MOTOR_REQUIRED = ("joint", "motor_id", "model", "kp", "kd", "lower", "upper", "max_velocity")
 _MOTOR_OPTIONAL = {
+    "role": "joint",
     "family": "damiao",
     "master_id": None,  # required for Damiao; a RobStride motor replies to the host id
     **dict.fromkeys(ROBSTRIDE_LIMITS),
@@ -230,7 +245,11 @@ def _check_keys(where: _Where, table: Any, known: set[str], required: tuple[str,
 
 
 def _parse(data: dict, source: str) -> MotorTable:
-    _check_keys(_Where(source, "file"), data, {"bus", "bridge", "models", "channels", "motor"}, ("motor",))
+    _check_keys(_Where(source, "file"), data, {"bus", "bridge", "models", "channels", "calibration", "motor"}, ("motor",))
+    where = _Where(source, "calibration")
+    required = _check_keys(where, data.get("calibration", {}), {"required"}).get("required", False)
+    if not isinstance(required, bool):
+        raise where.fail("required", f"must be true or false, got {required!r}")
 
     where = _Where(source, "bus")
     bus = {**_BUS_FIELDS, **_check_keys(where, data.get("bus", {}), set(_BUS_FIELDS))}
@@ -264,7 +283,7 @@ def _parse(data: dict, source: str) -> MotorTable:
     motors = tuple(_parse_motor(i, entry, models, bridge, source) for i, entry in enumerate(entries))
     _check_unique(motors, source)
     channels = _parse_channels(data.get("channels", {}), motors, source)
-    return MotorTable(motors, bitrate, timeout_ms, bridge, source, channels)
+    return MotorTable(motors, bitrate, timeout_ms, bridge, source, channels, calibration_required=required)
 
 
 def _parse_channels(raw: Any, motors: tuple[JointMotor, ...], source: str) -> tuple[ChannelSpec, ...]:
@@ -308,6 +327,8 @@ def _parse_motor(i: int, entry: Any, models: dict[str, MappingRanges], bridge: B
         raise where.fail("joint", f"must be a non-empty string, got {m['joint']!r}")
     if m["channel"] is not None and (not isinstance(m["channel"], str) or not m["channel"]):
         raise where.fail("channel", f"must be a non-empty string (or left out for the robot's channel), got {m['channel']!r}")
+    if m["role"] not in ROLES:
+        raise where.fail("role", f"must be one of {', '.join(map(repr, ROLES))}, got {m['role']!r}")
     if m["family"] not in FAMILY_MODELS:
         raise where.fail("family", f"unknown motor family {m['family']!r}; known: {', '.join(FAMILY_MODELS)}")
     if m["family"] != "damiao":
@@ -355,7 +376,7 @@ def _parse_motor(i: int, entry: Any, models: dict[str, MappingRanges], bridge: B
         model=m["model"],
         ranges=ranges,
         direction=m["direction"],
-        zero_offset=where.number(m, "zero_offset", lo=-ranges.pmax, hi=ranges.pmax),
+        zero_offset=where.number(m, "zero_offset"),
         scale=where.number(m, "scale", lo=0, lo_open=True),
         kp=where.number(m, "kp", lo=0, hi=kp_max),
         kd=where.number(m, "kd", lo=0, hi=kd_max),
@@ -367,20 +388,39 @@ def _parse_motor(i: int, entry: Any, models: dict[str, MappingRanges], bridge: B
         park_tolerance=m["park_tolerance"],
         family=m["family"],
         motor_limits=limits,
+        role=m["role"],
     )
-    # The soft limits and rate limit must be representable in the motor's MIT mapping.
-    for field, q in (("lower", lower), ("upper", upper)):
+    _check_mapping(motor, where)
+    return motor
+
+
+def check_representable(motor: JointMotor, where: str) -> JointMotor:
+    """Refuse (MotorTableError naming ``where`` and the field) a motor whose mapping the MIT frames cannot carry;
+    for values that do not come from a table file (a calibration applied to one)."""
+    source, _, entry = where.rpartition(": ")
+    _check_mapping(motor, _Where(source, entry))
+    return motor
+
+
+def _check_mapping(motor: JointMotor, where: _Where) -> None:
+    """The zero offset, soft limits and rate limit must be representable in the motor's MIT mapping."""
+    ranges = motor.ranges
+    if not abs(motor.zero_offset) <= ranges.pmax:
+        raise where.fail(
+            "zero_offset", f"must lie in [{-ranges.pmax:g}, {ranges.pmax:g}] (the {motor.model}'s range), got {motor.zero_offset!r}"
+        )
+    for field, q in (("lower", motor.lower), ("upper", motor.upper)):
         if abs(motor.to_motor(q)) >= ranges.pmax:
-            raise where.fail(field, f"maps to motor position {motor.to_motor(q):g} rad, outside the {m['model']}'s +-{ranges.pmax:g} rad")
+            raise where.fail(field, f"maps to motor position {motor.to_motor(q):g} rad, outside the {motor.model}'s +-{ranges.pmax:g} rad")
     if motor.max_velocity * motor.scale >= ranges.vmax:
         raise where.fail(
-            "max_velocity", f"maps to {motor.max_velocity * motor.scale:g} rad/s, beyond the {m['model']}'s VMAX {ranges.vmax:g}"
+            "max_velocity", f"maps to {motor.max_velocity * motor.scale:g} rad/s, beyond the {motor.model}'s VMAX {ranges.vmax:g}"
         )
-    if robstride and motor.max_velocity * motor.scale > dict(limits)["limit_spd"]:
+    limits = dict(motor.motor_limits)
+    if "limit_spd" in limits and motor.max_velocity * motor.scale > limits["limit_spd"]:
         raise where.fail(
             "limit_spd", f"is below the host rate limit ({motor.max_velocity * motor.scale:g} rad/s): the joint could not follow"
         )
-    return motor
 
 
 def _check_unique(motors: tuple[JointMotor, ...], source: str) -> None:

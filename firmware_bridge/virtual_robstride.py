@@ -192,6 +192,14 @@ class VirtualRobstrideMotor:
     def run_mode(self) -> int:
         return int(self.params[Param.RUN_MODE])
 
+    def back_drive(self, position: float, now: float) -> bool:
+        """A hand moves the disabled joint to ``position`` (reported rad); refused (False) while the motor drives it."""
+        self.advance(now)
+        if self.mode is MotorMode.MOTOR:
+            return False
+        self.p, self.v = position + self.zero, 0.0
+        return True
+
     # --- frames ---------------------------------------------------------------------------------------
 
     def handle(self, arbitration_id: int, data: bytes, now: float) -> list[Frame]:
@@ -430,6 +438,11 @@ class VirtualRobstride:
                 m.advance(now)
             return {name: m.mode for name, m in self.motors.items()}
 
+    def back_drive(self, key: str | int, position: float) -> bool:
+        """Move a disabled motor by hand to ``position`` (reported rad); False (and nothing moves) while it is enabled."""
+        with self._lock:
+            return self.motor(key).back_drive(position, time.monotonic())
+
     # --- fault injection ----------------------------------------------------------------------------------
 
     def _targets(self, keys: Iterable[str | int] | str | int | None) -> list[VirtualRobstrideMotor]:
@@ -508,7 +521,8 @@ class VirtualRobstride:
             try:
                 msg = bus.recv(timeout=max(0.0, self._next_wake(delayed)))
             except can.CanError:
-                msg = None  # a transport hiccup; keep serving
+                msg = None  # a transport hiccup (or a cable unplugged); keep serving,
+                self._stop.wait(0.005)  # but never spin on a dead link
             now = time.monotonic()
             outgoing: list[tuple[VirtualRobstrideMotor, Frame]] = []
             with self._lock:

@@ -184,12 +184,27 @@ def run(
     threads: Optional[int] = typer.Option(None, min=1, callback=thread_count, help="ONNX Runtime intra-op threads (default: all cores)."),
     realtime: bool = typer.Option(True, "--realtime/--fast", help="Sim: pace ticks like the robot, or run flat out."),
     robot: Optional[str] = typer.Option(
-        None, "--robot", help="Run on the DIYRobot over CAN: a channel (can0), or 'virtual' for in-process virtual motors."
+        None,
+        "--robot",
+        help="Run on the DIYRobot over CAN: 'diyrobot' (the real robot: firmware_bridge/diyrobot.toml, its channels and its "
+        "calibration), a channel (can0), or 'virtual' for in-process virtual motors.",
     ),
-    motors: Optional[Path] = typer.Option(None, help="Robot: motor table TOML (default: the shipped firmware_bridge/motors.toml)."),
+    motors: Optional[Path] = typer.Option(
+        None, help="Robot: motor table TOML (default: firmware_bridge/diyrobot.toml for diyrobot, else firmware_bridge/motors.toml)."
+    ),
+    calibration: Optional[Path] = typer.Option(
+        None,
+        help="Robot: calibration file from kinrt-edge calibrate (default: $KINRT_EDGE_CALIBRATION_DIR or "
+        "~/.config/kinrt-edge/calibration, <table name>.toml). A table that needs one (diyrobot.toml) is never enabled "
+        "without it; --dry-run reads feedback without enabling anything.",
+    ),
     can_interface: CanInterface = typer.Option("socketcan", help="Robot: python-can interface carrying the --robot channel."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Robot: compute and log every command without enabling the motors."),
-    prompt: Optional[str] = typer.Option(None, help="Robot: the instruction (default: the prompt of --task when it names one task)."),
+    prompt: Optional[str] = typer.Option(
+        None,
+        help="The instruction sent for every task (default: the task's prompt: the one the bundle's manifest lists for it, "
+        "else the DIYRobot's). Robot: without it, --task must name one task.",
+    ),
     camera: Optional[list[str]] = typer.Option(
         None,
         help="Robot: NAME=SOURCE per camera (NAME a policy view or the DIYRobot's cam_high/cam_left_wrist/cam_right_wrist): "
@@ -211,7 +226,7 @@ def run(
         check_output_folder(out, "--out")  # before the motors are enabled, not after the episode
         options = RobotRunOptions(
             robot=robot,
-            prompt=resolve_prompt(prompt, task),
+            prompt=resolve_prompt(prompt, task, bundle),
             episodes=episodes,
             seed=seed,
             max_steps=max_steps,
@@ -223,6 +238,7 @@ def run(
             dry_run=dry_run,
             cameras=parse_cameras(camera),
             channels=parse_channels(channel),
+            calibration=calibration,
             out_dir=out,
         )
         run_robot(bundle, options, console)
@@ -246,8 +262,45 @@ def run(
         threads=threads,
         record=record,
         out_dir=out,
+        prompt=prompt,
     )
     run_sim(bundle, options, console)
+
+
+@app.command("calibrate")
+@clear_errors
+def calibrate_cmd(
+    robot: str = typer.Option(
+        ..., "--robot", help="'diyrobot' (the real robot, firmware_bridge/diyrobot.toml), a CAN channel, or 'virtual'."
+    ),
+    motors: Optional[Path] = typer.Option(None, help="Motor table TOML (default: the robot's, as for run)."),
+    channel: Optional[list[str]] = typer.Option(None, help="NAME=DEVICE per motor-table channel (e.g. left=/dev/ttyUSB0); repeatable."),
+    can_interface: CanInterface = typer.Option("socketcan", help="python-can interface carrying the --robot channel."),
+    seconds: float = typer.Option(20.0, min=0.1, help="Time to move every joint by hand through its full range."),
+    rest_seconds: float = typer.Option(2.0, min=0.0, help="Time the robot is read in its rest pose (it must not move)."),
+    output: Optional[Path] = typer.Option(
+        None, "-o", "--output", help="Calibration file (default: $KINRT_EDGE_CALIBRATION_DIR or ~/.config/kinrt-edge/calibration)."
+    ),
+    yes: bool = typer.Option(False, "--yes", help="Run on the timers only, without waiting for Enter (also when stdin is no terminal)."),
+):
+    """Calibrate a robot by hand, motors disabled: its rest pose, then every joint through its range; writes the calibration file."""
+    from kinrt_edge.robot.calibrate import CalibrateOptions, run_calibration
+    from kinrt_edge.robot.run import parse_channels
+
+    if output is not None:
+        check_output_file(output, "--output", suffix=".toml")  # before the motors are read, not after the sweep
+    interactive = sys.stdin.isatty() and not yes
+    options = CalibrateOptions(
+        robot=robot,
+        motors=motors,
+        channels=parse_channels(channel),
+        can_interface=can_interface,
+        seconds=seconds,
+        rest_seconds=rest_seconds,
+        output=output,
+        prompt=console.input if interactive else None,
+    )
+    run_calibration(options, console)
 
 
 @app.command("bench")

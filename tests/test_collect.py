@@ -5,7 +5,7 @@ from typer.testing import CliRunner
 
 from kinrt_edge.cli import app
 from kinrt_edge.core.joints import CAMERA_NAMES, NUM_JOINTS
-from kinrt_edge.core.tasks import resolve_tasks
+from kinrt_edge.core.tasks import DEMO_PROMPTS, PROMPTS, resolve_tasks
 from kinrt_edge.data.dataset import DemoDataset
 from kinrt_edge.safety.robot_model import load_robot_model
 from kinrt_edge.sim.collect import collect, record_episode
@@ -22,7 +22,8 @@ def test_collected_episodes_load_with_frames_state_and_targets(tmp_path):
     dataset = DemoDataset(tmp_path / "data")
     assert dataset.meta.image_size == 32 and dataset.meta.control_hz == 20.0
     assert [(e.task, e.success) for e in dataset.episodes] == [(TASK, True)] * 2
-    assert dataset.episodes[0].prompt == PressButton.prompt
+    # new demonstrations carry the DIYRobot's own instruction, so a model trained on them is prompted like the real robot
+    assert dataset.episodes[0].prompt == PressButton.prompt == PROMPTS[TASK] != DEMO_PROMPTS[TASK]
 
     robot = load_robot_model()
     episode = dataset.load_episode(0)

@@ -279,3 +279,31 @@ def test_nan_check_covers_parity_figures_too(bundle_copy):
     with pytest.raises(BundleError, match="NaN or inf"):
         write_manifest(bundle_copy, dataclasses.replace(m, parity={**m.parity, "end_to_end_max_abs_err": float(np.nan)}))
     assert _leftovers(bundle_copy) == []
+
+
+# ---------------------------------------------------------------------------------------------- task prompts
+
+
+def test_task_prompts_may_be_listed_null_or_absent_and_stay_out_of_the_contract(tmp_path, tiny_data):
+    assert tiny_data["task_prompts"] is None  # a random checkpoint: unknown
+    listed = dict(tiny_data, task_prompts={"pick_box": "pick up the box"})
+    absent = {k: v for k, v in tiny_data.items() if k != "task_prompts"}  # a bundle exported before the key
+    for data, want in ((tiny_data, None), (listed, {"pick_box": "pick up the box"}), (absent, None)):
+        validate(data)
+        m = Manifest.from_dict(data)
+        assert m.task_prompts == want and m.to_dict()["task_prompts"] == want
+        # the prompts are not what the graphs were exported for: the sealed digest ignores them
+        assert m.contract_digest() == Manifest.from_dict(tiny_data).contract_digest()
+
+
+@pytest.mark.parametrize(
+    "prompts,pattern,schema",
+    [
+        ({"pick_box": ""}, "task_prompts", True),
+        ({"pick_box": 3}, "task_prompts", True),
+        (["pick up the box"], "task_prompts", True),
+        ({"pick_box": "pick " * 80}, r"task_prompts\['pick_box'\] needs \d+ tokens", False),  # the schema cannot count tokens
+    ],
+)
+def test_bad_task_prompts_are_refused(tmp_path, tiny_data, prompts, pattern, schema):
+    _check_rejected(tmp_path, dict(tiny_data, task_prompts=prompts), pattern, schema)

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from kinrt_edge.cli import app
 from kinrt_edge.core.joints import JOINT_NAMES
+from kinrt_edge.core.tasks import PROMPTS
 from kinrt_edge.safety import Reason
 from kinrt_edge.sim.tasks import TASK_NAMES
 
@@ -93,6 +94,7 @@ def test_realtime_episode_reports_control_jitter(tiny_bundle, tmp_path):
     )
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "pick_box_seed0.json").read_text())
+    assert summary["prompt"] == PROMPTS["pick_box"]  # the tiny bundle lists no task_prompts: the DIYRobot's prompt is sent
     period = summary["control_period"]
     assert period["paced"] is True and period["nominal_ms"] == 50.0
     assert set(period["jitter_ms"]) == {"p50", "p99"} and period["max_jitter_ms"] >= period["jitter_ms"]["p50"]
@@ -114,6 +116,17 @@ def test_a_rate_the_bundle_was_not_trained_for_is_refused(tiny_bundle, tmp_path)
 def test_bad_options_get_one_clear_error(tiny_bundle, tmp_path, args, message, code):
     result = run_cli("--sim", "--bundle", tiny_bundle, "--out", tmp_path, *args)
     assert result.exit_code == code and message in " ".join(result.output.split()), result.output
+
+
+def test_an_explicit_prompt_wins_and_a_prompt_too_long_is_refused_before_the_run(tiny_bundle, tmp_path):
+    args = ["--sim", "--bundle", tiny_bundle, "--task", "press_button,pull_bottle", "--max-steps", "2", "--fast", "--threads", "1"]
+    result = run_cli(*args, "--prompt", "press it", "--out", tmp_path / "ok")
+    assert result.exit_code == 0, result.output
+    for task in ("press_button", "pull_bottle"):
+        assert json.loads((tmp_path / "ok" / f"{task}_seed0.json").read_text())["prompt"] == "press it"
+    result = run_cli(*args, "--prompt", "press " * 60, "--out", tmp_path / "long")
+    assert result.exit_code == 1 and "tokens" in result.output and "at most 64" in " ".join(result.output.split()), result.output
+    assert not (tmp_path / "long" / "press_button_seed0.json").exists()
 
 
 def test_a_folder_that_is_not_a_bundle_is_refused(tmp_path):

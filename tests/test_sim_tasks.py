@@ -3,7 +3,10 @@
 import numpy as np
 import pytest
 
+from kinrt_edge.core.config import preset
 from kinrt_edge.core.errors import ConfigError
+from kinrt_edge.core.tasks import DEMO_PROMPTS, PROMPTS, prompt_for
+from kinrt_edge.core.tokenizer import BYTE_OFFSET, DEFAULT
 from kinrt_edge.sim.env import DIYRobotSim
 from kinrt_edge.sim.expert import ScriptedExpert, scripted_episode
 from kinrt_edge.sim.tasks import TASK_NAMES, get_task
@@ -21,12 +24,39 @@ def object_state(sim):
     return sim.data.qpos.copy(), sim.data.mocap_pos.copy()
 
 
-def test_the_paper_five_tasks_with_prompts():
+# The DIYRobot's own v3 prompts, task ids 0..4 (facts file section 7): the spec, so compared verbatim.
+DIYROBOT_PROMPTS = (
+    "Pick up the black pen, perform a right-to-left handover, and insert the pen into the black pen holder on the left side.",
+    "Put the pill box into the center of the notebook.",
+    "Perform a 90-degree clockwise rotation of the screwdriver using the right arm.",
+    "Pull the pill box onto the black pad beside it.",
+    "Press the green button once to switch the indicator light from green to red.",
+)
+
+
+def test_the_paper_five_tasks_with_the_diyrobot_prompts():
     assert TASK_NAMES == ("handover_pen", "pick_box", "rotate_screwdriver", "pull_bottle", "press_button")
-    prompts = [get_task(name).prompt for name in TASK_NAMES]
-    assert len(set(prompts)) == 5 and all(len(p) > 10 for p in prompts)
+    assert tuple(get_task(name).prompt for name in TASK_NAMES) == DIYROBOT_PROMPTS
+    assert tuple(PROMPTS.values()) == DIYROBOT_PROMPTS and set(DEMO_PROMPTS) == set(TASK_NAMES)
     with pytest.raises(ConfigError, match="unknown task"):
         get_task("fold_laundry")
+
+
+def test_a_bundle_prompts_each_task_as_it_was_trained_else_as_the_diyrobot():
+    assert prompt_for("pick_box", DEMO_PROMPTS) == "pick up the box and place it on the book"
+    assert prompt_for("pick_box", None) == prompt_for("pick_box", {"press_button": "press it"}) == DIYROBOT_PROMPTS[1]
+
+
+@pytest.mark.parametrize("name", ["tiny", "demo"])
+def test_every_diyrobot_prompt_fits_the_small_presets_as_words(name):
+    cfg = preset(name)
+    for prompt in DIYROBOT_PROMPTS:
+        needs = DEFAULT.length(prompt, cfg.prompt_state_tokens)  # template and 14 state tokens included
+        assert cfg.prompt_state_tokens == 14 and needs <= cfg.max_tokens, (prompt, needs)
+        tokens, mask = DEFAULT.tokenize(prompt, cfg.max_tokens, np.zeros(14))
+        assert mask.sum() == needs
+        # every word is in the vocabulary: no UTF-8 byte fallback
+        assert all(not BYTE_OFFSET <= t < BYTE_OFFSET + 256 for t in DEFAULT.encode_text(prompt)), prompt
 
 
 def test_reset_is_seeded(sim):

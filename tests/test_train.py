@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -9,18 +11,20 @@ import torch
 from export.checkpoint import load_checkpoint, random_checkpoint
 from export.clustering import cluster_dataset
 from export.train import TrainConfig, load_training_data, make_batch, train, training_step
+from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.joints import CAMERA_NAMES
+from kinrt_edge.core.manifest import read_manifest
+from kinrt_edge.core.manifest_schema import validate
+from kinrt_edge.core.tasks import PROMPTS
 from kinrt_edge.data.archetypes import save_labels
 from kinrt_edge.data.dataset import DatasetMeta, DemoDataset, DemoWriter, Episode
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    """Six short synthetic episodes (two motion types) at the tiny preset's 32 px."""
-    root = tmp_path_factory.mktemp("demos")
+def write_demos(root, episodes: int = 6, long_prompt: str | None = None):
+    """Short synthetic episodes (two motion types) at the tiny preset's 32 px, prompted as the DIYRobot is."""
     writer = DemoWriter(root, DatasetMeta(control_hz=20.0, image_size=32))
     rng = np.random.default_rng(0)
-    for e in range(6):
+    for e in range(episodes):
         T = 40
         ramp = np.linspace(0, 1, T)[:, None]
         direction = np.zeros(14, np.float32)
@@ -34,11 +38,17 @@ def dataset(tmp_path_factory):
                 state=state,
                 actions=actions,
                 task="pick_box" if e % 2 else "press_button",
-                prompt="pick up the box" if e % 2 else "press the button",
+                prompt=long_prompt or (PROMPTS["pick_box"] if e % 2 else PROMPTS["press_button"]),
                 seed=e,
                 success=True,
             )
         )
+    return root
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = write_demos(tmp_path_factory.mktemp("demos"))
     labels, _ = cluster_dataset(DemoDataset(root), k=4, seed=0)
     save_labels(root / "labels.npz", labels)
     return root
@@ -118,6 +128,24 @@ def test_train_is_deterministic_and_resumable(dataset, tmp_path):
 def test_dense_baseline_has_no_router(dataset, tmp_path):
     ckpt = train(dataset, None, tmp_path / "d.pt", TrainConfig(preset="tiny", routing="dense", steps=1, batch_size=2))
     assert ckpt.model.router is None and ckpt.config.num_experts == 0
+
+
+def test_a_trained_bundle_lists_the_prompts_it_was_trained_with(dataset, tmp_path):
+    from export.exporter import export_bundle
+
+    train(dataset, None, tmp_path / "i.pt", TrainConfig(preset="tiny", routing="implicit", steps=1, batch_size=2))
+    want = {"press_button": PROMPTS["press_button"], "pick_box": PROMPTS["pick_box"]}
+    assert load_checkpoint(tmp_path / "i.pt").extra["task_prompts"] == want
+    export_bundle(tmp_path / "i.pt", tmp_path / "bundle", steps=1, parity_count=1)
+    assert read_manifest(tmp_path / "bundle").task_prompts == want  # what run --sim and eval will send
+    validate(json.loads((tmp_path / "bundle" / "manifest.json").read_text()))
+
+
+def test_a_prompt_too_long_for_the_preset_is_refused_at_start(tmp_path):
+    root = write_demos(tmp_path / "long", episodes=1, long_prompt="press the button " * 20)
+    with pytest.raises(KinRTError, match=r"1 prompt\(s\) do not fit the preset's max_tokens 64; the longest, .* needs 83 tokens"):
+        train(root, None, tmp_path / "x.pt", TrainConfig(preset="tiny", routing="dense", steps=1, batch_size=2))
+    assert not (tmp_path / "x.pt").exists()
 
 
 def test_training_init_starts_every_action_expert_layer_as_the_identity():

@@ -77,6 +77,11 @@ class KinRTConfig:
         return (self.image_size // self.patch_size) ** 2
 
     @property
+    def prompt_state_tokens(self) -> int:
+        """State bins written into the prompt: one per joint when the state goes in as tokens, else none."""
+        return self.action_dim if self.state_mode == "tokens" else 0
+
+    @property
     def prefix_len(self) -> int:
         state_token = 1 if self.state_mode == "linear" else 0
         return len(self.camera_names) * self.tokens_per_image + self.max_tokens + state_token
@@ -115,7 +120,7 @@ PRESETS: dict[str, dict] = {
         num_kv_heads=1,
         head_dim=16,
         mlp_dim=128,
-        max_tokens=48,
+        max_tokens=64,  # the DIYRobot's longest prompt (handover_pen) is 52 with the template and 14 state tokens
         expert_width=32,
         expert_mlp_dim=64,
         router_type="mlp",
@@ -123,7 +128,8 @@ PRESETS: dict[str, dict] = {
     ),
     # The embedded demo: small images, few tokens, narrow widths; a whole chunk well under 100 ms on 2 cores.
     # Sized so `kinrt-edge train` runs thousands of steps in an hour on 2 cores (~0.6 GFLOP per sample,
-    # forward + backward): 16 tokens per camera, 48 prompt tokens (the longest sim prompt + state is ~36).
+    # forward + backward): 16 tokens per camera, 64 prompt tokens (the DIYRobot's longest prompt, handover_pen, is 52
+    # with the template and 14 state tokens; the shipped bundle was trained at 48 on the shorter demo prompts).
     "demo": dict(
         image_size=64,
         patch_size=16,
@@ -137,7 +143,7 @@ PRESETS: dict[str, dict] = {
         num_kv_heads=1,
         head_dim=64,
         mlp_dim=512,
-        max_tokens=48,
+        max_tokens=64,
         expert_width=64,
         expert_mlp_dim=256,
         router_type="mlp",

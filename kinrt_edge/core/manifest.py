@@ -1,7 +1,7 @@
 """`manifest.json`: the one contract between `export/` (the writer) and `kinrt_edge/` (the reader).
 
     bundle/
-      manifest.json          this file: format version, model config, graph IO, norm stats, names, sha256 of every file
+      manifest.json          this file: format version, model config, graph IO, norm stats, names, task prompts, sha256s
       prefix.onnx  + prefix.data            vision + prefix stream + router
       expert_<k>.onnx + expert_<k>.data     expert k's folded FFN weights (the part that differs)
       experts_shared.data                   weights every expert graph shares, stored once
@@ -57,6 +57,9 @@ REQUIRED = (
     "checkpoint_extra",
     "files",
 )
+# Keys a manifest may lack: a bundle exported before the key existed. Absent reads as None, which says "unknown", not a
+# guessed value, so the format version stays (and an older kinrt-edge still reads a newer bundle).
+OPTIONAL = ("task_prompts",)
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,8 @@ class Manifest:
     quantization_details: dict | None = None
     fidelity: dict | None = None  # a quantized variant's figures against the fp32 bundle
     checkpoint_extra: dict = field(default_factory=dict)
+    # the prompt each sim task was trained with (task name -> prompt); None: unknown (an imported or random checkpoint)
+    task_prompts: dict[str, str] | None = None
     created: str = ""
     files: dict[str, FileEntry] = field(default_factory=dict)  # filled in by write_manifest
     root: Path | None = field(default=None, compare=False)  # the folder it was read from (not serialized)
@@ -132,6 +137,7 @@ class Manifest:
             "parity": self.parity,
             "fidelity": self.fidelity,
             "checkpoint_extra": self.checkpoint_extra,
+            "task_prompts": self.task_prompts,
             "files": {name: dataclasses.asdict(entry) for name, entry in sorted(self.files.items())},
         }
 
@@ -172,6 +178,7 @@ class Manifest:
                 quantization_details=data["quantization_details"],
                 fidelity=data["fidelity"],
                 checkpoint_extra=dict(data["checkpoint_extra"]),
+                task_prompts=_task_prompts(data.get("task_prompts")),
                 created=str(data["created"]),
                 files={_bare(name): FileEntry(str(e["sha256"]), int(e["bytes"])) for name, e in data["files"].items()},
                 root=root,
@@ -215,6 +222,11 @@ class Manifest:
             problems.append(f"tokenizer vocabulary {self.tokenizer.vocab_size} != config.vocab_size {cfg.vocab_size}")
         if self.quantization is not None and self.quantization not in QUANTIZATIONS:
             problems.append(f"unknown quantization {self.quantization!r}")
+        # a listed prompt the model cannot take would fail on the first chunk of that task's episode
+        for task, prompt in (self.task_prompts or {}).items():
+            needs = self.tokenizer.length(prompt, cfg.prompt_state_tokens)
+            if needs > cfg.max_tokens:
+                problems.append(f"task_prompts[{task!r}] needs {needs} tokens, more than config.max_tokens {cfg.max_tokens}")
         for what, stats in (("state", self.state_stats), ("actions", self.action_stats)):
             problems += [f"norm_stats.{what}.{p}" for p in stats.problems(cfg.action_dim)]
         if not problems:  # shapes follow from the config, so only a sane config is worth comparing against
@@ -262,6 +274,14 @@ def _bare(name: str) -> str:
     if not name or name in (".", "..") or "/" in name or "\\" in name or os.path.isabs(name):
         raise ValueError(f"file {name!r} is not a plain file name inside the bundle")
     return name
+
+
+def _task_prompts(value) -> dict[str, str] | None:
+    if value is None:
+        return None
+    if not isinstance(value, dict) or not all(isinstance(k, str) and k and isinstance(v, str) and v.strip() for k, v in value.items()):
+        raise ValueError("task_prompts must be null or an object of task name -> non-empty prompt text")
+    return dict(value)
 
 
 def _tensor(d: dict) -> TensorSpec:

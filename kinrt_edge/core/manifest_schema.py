@@ -1,5 +1,6 @@
 """The JSON Schema of `manifest.json` (format version 2). The tests validate every exported and quantized bundle
-against it; `Manifest.from_dict` is the runtime's own check (the edge install has no jsonschema)."""
+against it; `Manifest.from_dict` is the runtime's own check (the edge install has no jsonschema). `task_prompts`
+(manifest.OPTIONAL) is not required: bundles exported before it lack it."""
 
 from __future__ import annotations
 
@@ -96,6 +97,12 @@ SCHEMA = {
         "parity": {"type": "object"},
         "fidelity": {"type": ["object", "null"]},
         "checkpoint_extra": {"type": "object"},
+        # task name -> the prompt the model was trained with for it; null: unknown
+        "task_prompts": {
+            "type": ["object", "null"],
+            "propertyNames": {"minLength": 1},
+            "additionalProperties": {"type": "string", "pattern": r"\S"},
+        },
         "files": {
             "type": "object",
             "minProperties": 1,

@@ -33,7 +33,8 @@ STATE_OFFSET = BYTE_OFFSET + 256
 WORD_OFFSET = STATE_OFFSET + STATE_BINS  # 515
 TYPE = "words+bytes+state-bins"
 
-# Template words, the DIYRobot tasks' vocabulary and common manipulation words.
+# Template words, the DIYRobot tasks' vocabulary and common manipulation words; the last line holds the words of the
+# DIYRobot's own prompts (core/tasks.py). A bundle carries its own list, so growing this one changes only new models.
 BASE_WORDS: tuple[str, ...] = tuple(
     dict.fromkeys(
         """
@@ -41,6 +42,7 @@ task state action : , ; . the a an and it to of with on in into onto from up dow
 left right both arm arms hand gripper grippers pick place put move push pull press rotate turn lift lower
 open close hold hand handover give take grasp release drop slide insert stack flip
 pen box book screwdriver bottle button region green red blue yellow table cup block
+- black perform holder side pill center notebook 90 degree clockwise rotation using pad beside once switch indicator light
 """.split()
     )
 )
@@ -83,13 +85,19 @@ class Tokenizer:
             ids += [index[piece]] if piece in index else [BYTE_OFFSET + b for b in piece.encode("utf-8")]
         return ids
 
+    def _ids(self, task: str, state_ids: list[int] | None) -> list[int]:
+        if state_ids is None:
+            return [BOS, *self.encode_text(f"task: {task}; action:")]
+        return [BOS, *self.encode_text(f"task: {task}, state:"), *state_ids, *self.encode_text("; action:")]
+
+    def length(self, task: str, state_tokens: int = 0) -> int:
+        """How many tokens `tokenize` needs for this prompt, with ``state_tokens`` state bins in it (0: no state)."""
+        return len(self._ids(task, [STATE_OFFSET] * state_tokens if state_tokens else None))
+
     def tokenize(self, task: str, max_tokens: int, normalized_state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Encode a prompt -> (tokens (max_tokens,) int64, mask (max_tokens,) bool); padding at the end."""
-        if normalized_state is None:
-            ids = [BOS, *self.encode_text(f"task: {task}; action:")]
-        else:
-            state_ids = (STATE_OFFSET + discretize_state(normalized_state)).tolist()
-            ids = [BOS, *self.encode_text(f"task: {task}, state:"), *state_ids, *self.encode_text("; action:")]
+        state_ids = None if normalized_state is None else (STATE_OFFSET + discretize_state(normalized_state)).tolist()
+        ids = self._ids(task, state_ids)
         if len(ids) > max_tokens:
             raise ObservationError(
                 f"prompt {shorten(task)!r} needs {len(ids)} tokens but the model takes at most {max_tokens}; "

@@ -1,7 +1,7 @@
 """The DIYRobot over CAN as the chunk executor's Robot: ``read_state``, ``read_images``, ``send_targets``, ``close``.
 
-    robot = CanRobot.open("can0", control_hz=20)      # or "virtual": virtual motors of the table's family, in-process
-    q = robot.read_state()                             # (14,) JOINT_NAMES order, newest feedback
+    robot = CanRobot.open("can0", control_hz=20)      # or "virtual": the table's virtual motors (firmware_bridge.virtual_robot)
+    q = robot.read_state()                             # (14,) JOINT_NAMES order, newest feedback (held motors not included)
     images = robot.read_images()                       # fresh camera frames only
     robot.send_targets(targets)                        # returns once the targets went out (one control period)
     robot.close()                                      # park at a safe speed, then disable
@@ -26,12 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from firmware_bridge.bus import JointState, MotorBus
+from firmware_bridge.calibration import Calibration, apply_calibration
 from firmware_bridge.errors import BridgeError
-from firmware_bridge.motor_table import ChannelSpec, MotorTable
-from firmware_bridge.robstride import MotorMode
-from firmware_bridge.virtual_firmware import VirtualFirmware
-from firmware_bridge.virtual_robstride import VirtualMotorSpec, VirtualRobstride
-from kinrt_edge.core.errors import ConfigError, RobotMismatchError
+from firmware_bridge.motor_table import MotorTable
+from firmware_bridge.virtual_operator import power_on_positions
+from firmware_bridge.virtual_robot import VirtualRobot
+from kinrt_edge.core.errors import RobotMismatchError
 from kinrt_edge.core.joints import CAMERA_NAMES, JOINT_NAMES
 from kinrt_edge.robot.camera import Camera, CameraRig, open_source
 from kinrt_edge.robot.motor_limits import load_motor_table
@@ -41,58 +41,29 @@ VIRTUAL_CHANNEL = "kinrt-virtual-robot"
 _virtual_robots = itertools.count()  # each virtual robot gets its own channel
 
 
-class VirtualArms:
-    """Virtual RobStride motors for a RobStride table: one ``VirtualRobstride`` per channel's virtual bus."""
-
-    def __init__(self, table: MotorTable, devices: dict[str | None, str]):
-        groups: dict[str, list[VirtualMotorSpec]] = {}
-        for m in table.motors:  # each motor powers on at its rest pose
-            groups.setdefault(devices[m.channel], []).append(VirtualMotorSpec(m.motor_id, m.joint, m.ranges, position=m.to_motor(m.rest)))
-        self.channels = {device: VirtualRobstride(specs, device) for device, specs in groups.items()}
-
-    def start(self) -> VirtualArms:
-        try:
-            for arm in self.channels.values():
-                arm.start()
-        except BaseException:
-            self.stop()
-            raise
-        return self
-
-    def stop(self) -> None:
-        for arm in self.channels.values():
-            arm.stop()
-
-    def modes(self) -> dict[str, MotorMode]:
-        return {name: mode for arm in self.channels.values() for name, mode in arm.modes().items()}
-
-    def motor(self, joint: str):
-        return next(arm.motor(joint) for arm in self.channels.values() if joint in arm.motors)
-
-
-def _virtual_motors(table: MotorTable, channel: str) -> tuple[MotorTable, VirtualFirmware | VirtualArms]:
-    """The table re-pointed at in-process virtual buses, and the virtual motors of its family serving them."""
-    families = {m.family for m in table.motors}
-    named = list(table.channel_names)
-    if families == {"damiao"}:
-        # VirtualFirmware serves a named channel on the virtual bus of that name (unchanged behaviour).
-        table = dataclasses.replace(table, channels=tuple(ChannelSpec(n, "virtual", n) for n in named))
-        return table, VirtualFirmware(table, channel)
-    if families == {"robstride"}:
-        # One virtual bus per channel, unique to this robot: the real devices (serial ports) are never opened.
-        devices: dict[str | None, str] = {None: channel, **{n: f"{channel}-{n}" for n in named}}
-        table = dataclasses.replace(table, channels=tuple(ChannelSpec(n, "virtual", devices[n]) for n in named))
-        return table, VirtualArms(table, devices)
-    raise ConfigError(f"{table.source}: the virtual robot runs one motor family per table, this one mixes {', '.join(sorted(families))}")
+def start_virtual_robot(table: MotorTable) -> VirtualRobot:
+    """The virtual motors of ``table`` (uncalibrated: each at its true rest pose), started on a channel unique to them."""
+    # The virtual motors share this process's CPU and GIL with the policy: give their replies the
+    # slack a busy Python process needs; the watchdog rules themselves stay those of the table.
+    table = dataclasses.replace(
+        table,
+        motor_timeout_ms=max(table.motor_timeout_ms, 1000.0),
+        bridge=dataclasses.replace(table.bridge, max_feedback_age_ms=max(table.bridge.max_feedback_age_ms, 1000.0)),
+    )
+    channel = f"{VIRTUAL_CHANNEL}-{next(_virtual_robots)}"
+    # Every family the table names; robstride_at over a pty cable. A table that needs calibration gets motors whose
+    # true zeros are not its placeholders (firmware_bridge.virtual_operator), so only a calibration reads them right.
+    positions = power_on_positions(table) if table.calibration_required else None  # None: each at the table's rest
+    return VirtualRobot(table, channel, motor_positions=positions).start()
 
 
 class CanRobot:
     joint_names = JOINT_NAMES
 
-    def __init__(
-        self, bus: MotorBus, cameras: CameraRig, *, firmware: VirtualFirmware | VirtualArms | None = None, max_hold_s: float = 2.0
-    ):
+    def __init__(self, bus: MotorBus, cameras: CameraRig, *, firmware: VirtualRobot | None = None, max_hold_s: float = 2.0):
         self.bus, self.cameras, self.firmware = bus, cameras, firmware
+        # The policy's 14 joints within the table's motors; held motors (base, lift) keep the bus's fixed setpoints.
+        self._policy = np.array([i for i, m in enumerate(bus.motors) if m.role == "joint"])
         self.camera_names = tuple(cameras.cameras)
         self.control_hz = 1.0 / bus.period_s
         self.max_hold_s = max_hold_s
@@ -124,34 +95,34 @@ class CanRobot:
         image_size: int = 224,
         max_image_age_s: float = 0.2,
         max_hold_s: float = 2.0,
+        calibration: Calibration | None = None,
     ) -> CanRobot:
         """Open ``robot`` (a CAN channel such as ``can0``, or ``virtual``), enable it safely and start its cameras.
 
         ``motors`` is a motor table (a file, or one already loaded; default: the shipped one), refused unless
         it fits the URDF (:mod:`kinrt_edge.robot.motor_limits`). ``cameras`` maps camera names to sources
         (device index, video file, image folder, ``synthetic``); the default is devices 0, 1, 2 on hardware
-        and synthetic frames on ``virtual``.
+        and synthetic frames on ``virtual``. ``calibration`` is applied to the table (on ``virtual``, after its
+        motors are made from the uncalibrated table: the calibration reads them, it does not move them).
         """
         # Before any bus, firmware or camera exists: a table wider than the URDF never reaches a motor.
         table = load_motor_table(motors)
+        # Inside the table's limits by construction (so inside the URDF's); refused here, before anything opens.
+        calibrated = None if calibration is None else apply_calibration(table, calibration)
         virtual = robot == VIRTUAL
         if cameras is None:
             cameras = {name: ("synthetic" if virtual else i) for i, name in enumerate(CAMERA_NAMES)}
         period = 1.0 / control_hz
         firmware = None
         if virtual:
-            # The virtual motors share this process's CPU and GIL with the policy: give their replies the
-            # slack a busy Python process needs; the watchdog rules themselves stay those of the table.
-            table = dataclasses.replace(
-                table,
-                motor_timeout_ms=max(table.motor_timeout_ms, 1000.0),
-                bridge=dataclasses.replace(table.bridge, max_feedback_age_ms=max(table.bridge.max_feedback_age_ms, 1000.0)),
-            )
-            channel = f"{VIRTUAL_CHANNEL}-{next(_virtual_robots)}"
-            table, firmware = _virtual_motors(table, channel)  # the family the table names (Damiao or RobStride)
-            firmware.start()
+            firmware = start_virtual_robot(table)
+            table = firmware.table
+            if calibrated is not None:  # the calibrated motors on the virtual robot's channels
+                table = dataclasses.replace(table, motors=calibrated.motors, calibration=calibrated.calibration)
+            channel = firmware.channel
             bus = MotorBus(table, channel, interface="virtual", period_s=period, reply_timeout_s=max(period, 0.25), dry_run=dry_run)
         else:
+            table = calibrated or table
             bus = MotorBus(table, robot, interface=can_interface, bitrate=bitrate, period_s=period, dry_run=dry_run)
         rig = None
         try:
@@ -176,7 +147,7 @@ class CanRobot:
     def read_state(self) -> np.ndarray:
         self._raise_if_stopped()
         with self._cv:
-            return self._state.positions.copy()
+            return self._state.positions[self._policy]
 
     def read_images(self) -> dict[str, np.ndarray]:
         return self.cameras.read_images()
@@ -188,7 +159,9 @@ class CanRobot:
             raise RobotMismatchError(f"targets must have shape ({len(JOINT_NAMES)},) in JOINT_NAMES order, got {targets.shape}")
         with self._cv:
             self._raise_if_stopped()
-            self._target = targets
+            full = self.bus.setpoints.copy()  # held motors' entries: their fixed setpoints
+            full[self._policy] = targets
+            self._target = full
             self._queued += 1
             wanted = self._queued
             self._last_target_at = time.monotonic()

@@ -5,6 +5,9 @@ MIT mapping can represent) but knows nothing of the robot's kinematics, and must
 it never imports ``kinrt_edge``. The robot side meets both, so the check lives here and
 :meth:`kinrt_edge.robot.can_robot.CanRobot.open` runs it before any bus or motor opens.
 
+Held motors (``role = "held"``: the DIYRobot's Damiao base wheels and lift) are not in the
+URDF nor in the policy's state; only the table's own checks bound them.
+
 Units agree without conversion: a table's ``lower``/``upper``/``rest``/``max_velocity``
 are joint units (rad, or metres of finger travel for a gripper; ``scale`` only maps them
 to motor rad), the units of the URDF's command joints (``urdf/README.md``).
@@ -23,8 +26,11 @@ from kinrt_edge.safety.robot_model import RobotModel, load_robot_model
 def load_motor_table(motors: str | Path | MotorTable | None = None, model: RobotModel | None = None) -> MotorTable:
     """A motor table (a TOML file, one already loaded, or the shipped default), checked against the robot."""
     table = motors if isinstance(motors, MotorTable) else MotorTable.load(motors) if motors else MotorTable.default()
-    if table.joints != JOINT_NAMES:
-        raise RobotMismatchError(f"{table.source} drives {list(table.joints)}; the policy's joint order is {list(JOINT_NAMES)}")
+    # Only the policy's joints (role "joint") must be the 14, in order; held motors (base, lift) may be added anywhere.
+    if table.policy_joints != JOINT_NAMES:
+        raise RobotMismatchError(
+            f'{table.source} drives {list(table.policy_joints)} (role "joint"); the policy\'s joint order is {list(JOINT_NAMES)}'
+        )
     return check_motor_table(table, model)
 
 
@@ -33,6 +39,8 @@ def check_motor_table(table: MotorTable, model: RobotModel | None = None) -> Mot
     model = model or load_robot_model()
     index = {name: i for i, name in enumerate(model.joint_names)}
     for m in table.motors:
+        if m.role == "held":  # not part of the arm model: the bridge alone bounds it (its table entry)
+            continue
         if m.joint not in index:
             raise RobotMismatchError(f"{table.source}: {m.joint}: the URDF ({model.urdf_path.name}) has no such command joint")
         i = index[m.joint]

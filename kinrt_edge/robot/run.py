@@ -5,7 +5,9 @@ bridge), always paced in real time. ``--robot virtual`` drives virtual motors of
 the table's family (Damiao or RobStride, one virtual bus per channel) in-process
 with synthetic (or replayed) camera frames; ``--channel NAME=DEVICE`` moves a table
 channel onto another device (``left=/dev/ttyUSB0``) without editing the table; ``--dry-run``
-computes and logs every command without enabling a motor. Whatever ends the
+computes and logs every command without enabling a motor. ``--robot diyrobot`` is the real DIYRobot: the
+shipped ``firmware_bridge/diyrobot.toml``, its channels and its calibration (``calibration_store``); a table that
+needs a calibration is refused before anything opens when none is found, except for a dry run. Whatever ends the
 run (its last episode, Ctrl-C, a watchdog trip, an error), the robot is
 parked and disabled, or damped then disabled after a fault, and the episode
 summaries written so far stay on disk.
@@ -26,7 +28,9 @@ from kinrt_edge.core import tasks
 from kinrt_edge.core.errors import ConfigError, ObservationError
 from kinrt_edge.core.fsio import write_json
 from kinrt_edge.core.joints import CAMERA_ALIASES
+from kinrt_edge.core.manifest import read_manifest
 from kinrt_edge.core.text import shorten
+from kinrt_edge.robot.calibration_store import resolve_calibration, robot_table_path
 from kinrt_edge.robot.can_robot import CanRobot
 from kinrt_edge.robot.motor_limits import load_motor_table
 from kinrt_edge.runtime.bundle import resolve_bundle
@@ -53,6 +57,7 @@ class RobotRunOptions:
     dry_run: bool = False
     cameras: dict[str, str] = field(default_factory=dict)  # name -> source; empty: the robot's defaults
     channels: dict[str, str] = field(default_factory=dict)  # table channel -> device (--channel), replacing the table's
+    calibration: Path | None = None  # default: the table's default calibration file (calibration_store), when it needs one
     max_image_age_ms: float = 200.0
     out_dir: Path = Path("runs")
 
@@ -120,14 +125,16 @@ def check_prompt_fits(prompt: str, policy: Policy) -> None:
         ) from None
 
 
-def resolve_prompt(prompt: str | None, task: str) -> str:
-    """The instruction: ``--prompt``, or the prompt of ``--task`` when it names one sim task."""
+def resolve_prompt(prompt: str | None, task: str, bundle: Path | None = None) -> str:
+    """The instruction: ``--prompt``, or the prompt of ``--task`` when it names one sim task: the one ``bundle``
+    (None: the embedded one) was trained with for that task when its manifest lists it, else the DIYRobot's."""
     if prompt is not None:  # given, even empty: checked as given, never replaced by the task's
         return check_prompt(prompt)
     names = tasks.resolve_tasks(task)
     if len(names) != 1:
         raise ConfigError("the robot needs an instruction: give --prompt TEXT (or --task with a single task name)")
-    return tasks.PROMPTS[names[0]]
+    # only the manifest is read here; run_robot verifies the whole bundle before the robot opens
+    return tasks.prompt_for(names[0], read_manifest(resolve_bundle(bundle)).task_prompts)
 
 
 def run_robot(bundle: Path | None, options: RobotRunOptions, console: Console | None = None) -> list[dict]:
@@ -135,6 +142,9 @@ def run_robot(bundle: Path | None, options: RobotRunOptions, console: Console | 
     console = console or Console(stderr=True)
     # Every input is checked before the robot opens: nothing may fail once the motors are enabled.
     prompt = check_prompt(options.prompt)
+    # The table and its calibration first: a robot that may not be enabled is refused before the policy loads.
+    table = load_robot_table(robot_table_path(options.robot, options.motors), options.channels)  # checked against the URDF
+    calibration = resolve_calibration(table, options.robot, options.calibration, dry_run=options.dry_run)
     bundle_dir = resolve_bundle(bundle)
     policy = Policy.load(bundle_dir, threads=options.threads)
     check_prompt_fits(prompt, policy)
@@ -142,7 +152,6 @@ def run_robot(bundle: Path | None, options: RobotRunOptions, console: Console | 
     control_hz = float(options.control_hz or manifest.control_hz)
     safety = SafetyLayer(control_hz)
     max_steps = options.max_steps or DEFAULT_MAX_STEPS
-    table = load_robot_table(options.motors, options.channels)  # parsed, checked against the URDF, devices applied
     mode = "dry run, motors stay disabled" if options.dry_run else "motors enabled"
     console.print(f"robot {escape(options.robot)}: opening ({mode}) at {control_hz:g} Hz")  # a channel name may hold [brackets]
     robot = CanRobot.open(
@@ -154,9 +163,16 @@ def run_robot(bundle: Path | None, options: RobotRunOptions, console: Console | 
         cameras=options.cameras or None,
         image_size=manifest.image_size,
         max_image_age_s=options.max_image_age_ms * 1e-3,
+        calibration=calibration,
     )
     summaries: list[dict] = []
     run_summary = {"bundle": str(bundle_dir), "robot": options.robot, "prompt": prompt, "episodes": summaries}
+    run_summary["calibration"] = robot.bus.table.calibration
+    if robot.bus.uncalibrated:  # a dry run without calibration: what it reads is not where the joints are
+        run_summary["warnings"] = [f"{table.source} is not calibrated: joint positions are read with its placeholder zeros"]
+        run_summary["warnings"] += robot.bus.warnings
+        for warning in run_summary["warnings"]:
+            console.print(f"[yellow]warning:[/] {escape(warning)}")
     try:
         with ChunkExecutor(
             policy,

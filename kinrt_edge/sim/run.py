@@ -16,7 +16,10 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from kinrt_edge.core import tasks as task_names
+from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.core.fsio import write_json
+from kinrt_edge.core.text import shorten
 from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.executor import ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
@@ -38,6 +41,24 @@ class SimRunOptions:
     threads: int | None = None
     record: Path | None = None
     out_dir: Path = Path("runs")
+    prompt: str | None = None  # sent for every task instead of the task's prompt
+
+
+def task_prompts(manifest, options: SimRunOptions) -> dict[str, str]:
+    """The prompt each task's episodes send: ``options.prompt`` when given, else the one the bundle was trained with
+    for that task (its manifest's ``task_prompts``), else the DIYRobot's (`core.tasks.PROMPTS`). Checked to fit
+    the policy before any episode starts, so a long prompt is one clear error, not a failure mid-run."""
+    prompts = {t: options.prompt if options.prompt is not None else task_names.prompt_for(t, manifest.task_prompts) for t in options.tasks}
+    for task, prompt in prompts.items():
+        if not prompt.strip():
+            raise ConfigError(f"the prompt is empty ({shorten(prompt)!r}); give the instruction as --prompt TEXT")
+        needs = manifest.tokenizer.length(prompt, manifest.config.prompt_state_tokens)
+        if needs > manifest.max_tokens:
+            raise ConfigError(
+                f"{task}: the prompt {shorten(prompt)!r} needs {needs} tokens with the template and state, the policy takes at most "
+                f"{manifest.max_tokens}; give a shorter --prompt or use a bundle trained with this prompt"
+            )
+    return prompts
 
 
 def run_sim(bundle: Path | None, options: SimRunOptions, console: Console | None = None, policy=None) -> list[dict]:
@@ -51,6 +72,7 @@ def run_sim(bundle: Path | None, options: SimRunOptions, console: Console | None
     manifest = policy.manifest
     control_hz = float(options.control_hz or manifest.control_hz or DEFAULT_CONTROL_HZ)
     safety = SafetyLayer(control_hz)
+    prompts = task_prompts(manifest, options)  # before the recorder opens its file
     recorder = VideoRecorder(options.record, tuple(manifest.camera_names), fps=control_hz) if options.record else None
     summaries = []
     video_error = None
@@ -58,7 +80,7 @@ def run_sim(bundle: Path | None, options: SimRunOptions, console: Console | None
     try:
         for task in options.tasks:
             with DIYRobotSim(task, control_hz=control_hz, image_size=manifest.image_size, camera_names=tuple(manifest.camera_names)) as sim:
-                summaries += _run_task(policy, sim, safety, options, control_hz, recorder, console)
+                summaries += _run_task(policy, sim, prompts[task], safety, options, control_hz, recorder, console)
         completed = True
     finally:
         if recorder is not None:
@@ -80,6 +102,7 @@ def run_sim(bundle: Path | None, options: SimRunOptions, console: Console | None
 def _run_task(
     policy,
     sim: DIYRobotSim,
+    prompt: str,
     safety: SafetyLayer,
     options: SimRunOptions,
     control_hz: float,
@@ -89,6 +112,7 @@ def _run_task(
     task = sim.task
     budget = options.max_steps or round(task.max_steps * control_hz / DEFAULT_CONTROL_HZ)
     summaries = []
+    console.print(f"{escape(task.name)}: prompt {escape(repr(prompt))}")  # the one sent, also in each episode summary
     with ChunkExecutor(
         policy,
         sim,
@@ -106,17 +130,17 @@ def _run_task(
                 recorder.submit(sim.model, sim.data, f"{task.name}  seed {seed}  step {step + 1}/{budget}")
 
             stats = executor.run_episode(
-                task.prompt, budget, stop_when=lambda: sim.succeeded, seed=seed, on_step=on_step if recorder is not None else None
+                prompt, budget, stop_when=lambda: sim.succeeded, seed=seed, on_step=on_step if recorder is not None else None
             )
-            summaries.append(_report(sim, seed, stats, options, console))
+            summaries.append(_report(sim, prompt, seed, stats, options, console))
     return summaries
 
 
-def _report(sim: DIYRobotSim, seed: int, stats, options: SimRunOptions, console: Console) -> dict:
+def _report(sim: DIYRobotSim, prompt: str, seed: int, stats, options: SimRunOptions, console: Console) -> dict:
     task = sim.task
     summary = {
         "task": task.name,
-        "prompt": task.prompt,
+        "prompt": prompt,  # the one the policy got
         "seed": seed,
         "success": bool(sim.succeeded),
         **stats.summary(),

@@ -1,7 +1,7 @@
 """The DIYRobot's left arm through the AT framing: MotorBus on ``robstride_at`` -> pty -> virtual RobStride O3s.
 
-Two real pseudo-terminals joined by a byte relay stand in for the CH340 adapter and its
-cable: the bridge opens one slave path as the arm's device (as it opens
+Two real pseudo-terminals joined by a byte relay (``firmware_bridge.serial_cable``) stand in for
+the CH340 adapter and its cable: the bridge opens one slave path as the arm's device (as it opens
 /dev/diyrobot/follower-left), and a VirtualRobstride serves the motors on a RobStrideATBus
 opened on the other. Every frame crosses as AT bytes both ways; no mocks.
 """
@@ -9,55 +9,22 @@ opened on the other. Every frame crosses as AT bytes both ways; no mocks.
 from __future__ import annotations
 
 import dataclasses
-import os
-import select
-import threading
-import tty
+import re
 from importlib import resources
 
 from firmware_bridge.bus import MotorBus
 from firmware_bridge.motor_table import MotorTable
 from firmware_bridge.robstride import MotorMode
 from firmware_bridge.robstride_at import RobStrideATBus
+from firmware_bridge.serial_cable import SerialCable
 from firmware_bridge.virtual_robstride import VirtualMotorSpec, VirtualRobstride
 
 
-class Cable:
-    """Two pty pairs whose masters are relayed to each other: a serial link between two slave paths."""
-
-    def __init__(self) -> None:
-        self._pairs = [os.openpty(), os.openpty()]
-        for _, slave in self._pairs:
-            tty.setraw(slave)
-        self.paths = [os.ttyname(slave) for _, slave in self._pairs]
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._relay, name="at-cable", daemon=True)
-        self._thread.start()
-
-    def _relay(self) -> None:
-        a, b = (master for master, _ in self._pairs)
-        other = {a: b, b: a}
-        while not self._stop.is_set():
-            for fd in select.select([a, b], [], [], 0.01)[0]:
-                try:
-                    data = os.read(fd, 4096)
-                except OSError:  # a side with no opener yet reads EIO; nothing to carry
-                    continue
-                view = memoryview(data)
-                while view:
-                    view = view[os.write(other[fd], view) :]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
-        for master, slave in self._pairs:
-            os.close(master)
-            os.close(slave)
-
-
 def test_left_arm_enables_moves_and_parks_over_at_frames():
-    full = MotorTable.load(resources.files("firmware_bridge").joinpath("diyrobot.toml"))
-    cable = Cable()
+    text = resources.files("firmware_bridge").joinpath("diyrobot.toml").read_text()
+    # Its zero offsets are placeholders here as on the virtual motors: lift the calibration requirement.
+    full = MotorTable.from_toml(re.sub(r"(?m)^\[calibration\]\n(?:\w+ *=.*\n)*", "", text), source="diyrobot.toml")
+    cable = SerialCable()
     host_path, adapter_path = cable.paths
     # The shipped left arm only, its device moved onto the cable (what --channel left=PATH does).
     left = dataclasses.replace(full, motors=full.motors[:7], channels=(full.channel("left"),)).with_devices({"left": host_path})
@@ -77,6 +44,8 @@ def test_left_arm_enables_moves_and_parks_over_at_frames():
         assert bus.report.parked and bus.report.done
         assert set(arm.modes().values()) == {MotorMode.RESET}  # every motor disabled through the AT link
         assert not arm.errors
+        sent, received = cable.bytes_carried
+        assert sent >= 17 * bus.frames_sent and received >= 17 * 7 and cable.dropped_bytes == 0  # 17 AT bytes per frame
     finally:
         arm.stop()
         served.shutdown()

@@ -1,7 +1,7 @@
 """The real DIYRobot's motor table (firmware_bridge/diyrobot.toml): 14 RobStride O3 on two AT adapters.
 
 It must load, fit the URDF, and drive the closed loop against virtual RobStride motors
-(`run --robot virtual --motors firmware_bridge/diyrobot.toml`), one virtual bus per arm.
+(`run --robot virtual --motors firmware_bridge/diyrobot.toml`), each arm over the AT framing on a pty cable.
 """
 
 import json
@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 
 from firmware_bridge.motor_table import MotorTable
 from firmware_bridge.robstride import MotorMode
+from firmware_bridge.virtual_operator import true_zero_error
 from kinrt_edge.cli import app
 from kinrt_edge.core.joints import CAMERA_NAMES, JOINT_NAMES
 from kinrt_edge.robot import CanRobot
@@ -50,8 +51,8 @@ def test_the_diyrobot_table_loads_and_fits_the_urdf():
         assert m.max_velocity * m.scale < limits["limit_spd"] < m.ranges.vmax and limits["limit_torque"] < m.ranges.tmax
 
 
-def test_virtual_robstride_robot_moves_parks_and_disables():
-    robot = CanRobot.open("virtual", motors=TABLE, control_hz=50.0, image_size=32)
+def test_virtual_robstride_robot_moves_parks_and_disables(diyrobot_calibration):
+    robot = CanRobot.open("virtual", motors=TABLE, control_hz=50.0, image_size=32, calibration=diyrobot_calibration)
     try:
         q0 = robot.read_state()
         np.testing.assert_allclose(q0, [m.rest for m in robot.bus.motors], atol=1e-3)
@@ -60,18 +61,21 @@ def test_virtual_robstride_robot_moves_parks_and_disables():
         for k in range(1, 41):
             robot.send_targets(q0 + (target - q0) * min(1.0, k / 20))
         assert robot.read_state()[3] == pytest.approx(0.3, abs=0.05) and robot.read_state()[13] == pytest.approx(0.03, abs=0.003)
-        assert robot.firmware.motor("right_gripper").position == pytest.approx(1.5, abs=0.15)  # motor rad on the virtual O3
+        # motor rad on the virtual O3, whose true zero the calibration found
+        assert robot.firmware.motor("right_gripper").position == pytest.approx(1.5 + true_zero_error(17), abs=0.15)
     finally:
         robot.close()
     summary = robot.summary()
     assert summary["shutdown"]["parked"] and summary["shutdown"]["done"] and summary["trip"] is None
-    assert set(summary["channels"]) == {"left", "right"} and {c["interface"] for c in summary["channels"].values()} == {"virtual"}
+    # Each arm keeps its robstride_at interface, on a pty cable to its virtual motors (firmware_bridge.virtual_robot).
+    assert set(summary["channels"]) == {"left", "right"} and {c["interface"] for c in summary["channels"].values()} == {"robstride_at"}
     assert set(robot.firmware.modes().values()) == {MotorMode.RESET}  # every motor ends disabled
 
 
-def test_a_short_episode_on_virtual_robstride_motors(tiny_bundle, tmp_path):
+def test_a_short_episode_on_virtual_robstride_motors(tiny_bundle, tmp_path, diyrobot_calibration):
     out = tmp_path / "runs"
-    args = ["--robot", "virtual", "--motors", TABLE, "--bundle", tiny_bundle, "--prompt", "press the button"]
+    args = ["--robot", "virtual", "--motors", TABLE, "--calibration", diyrobot_calibration.source, "--bundle", tiny_bundle]
+    args += ["--prompt", "press the button"]
     result = runner.invoke(
         app, ["run", *map(str, args), "--max-steps", "20", "--actions-per-chunk", "10", "--threads", "1", "--out", str(out)]
     )
@@ -87,9 +91,10 @@ def test_a_short_episode_on_virtual_robstride_motors(tiny_bundle, tmp_path):
     assert "parked and disabled" in result.output
 
 
-def test_channel_option_replaces_a_device_and_refuses_unknown_names(tiny_bundle, tmp_path):
+def test_channel_option_replaces_a_device_and_refuses_unknown_names(tiny_bundle, tmp_path, diyrobot_calibration):
     synthetic = [arg for name in CAMERA_NAMES for arg in ("--camera", f"{name}=synthetic")]
-    base = ["run", "--robot", "diyrobot", "--motors", str(TABLE), *synthetic, "--bundle", str(tiny_bundle), "--prompt", "x"]
+    base = ["run", "--robot", "diyrobot", "--motors", str(TABLE), "--calibration", diyrobot_calibration.source, *synthetic]
+    base += ["--bundle", str(tiny_bundle), "--prompt", "x"]
     result = runner.invoke(app, [*base, "--channel", "middle=/dev/ttyUSB0", "--out", str(tmp_path)])
     assert result.exit_code == 1 and "no channel 'middle'" in result.output and "channels: left, right" in result.output
     result = runner.invoke(app, [*base, "--channel", "left", "--out", str(tmp_path)])

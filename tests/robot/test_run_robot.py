@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from kinrt_edge.cli import app
 from kinrt_edge.core.joints import CAMERA_NAMES
+from kinrt_edge.core.tasks import PROMPTS
 
 runner = CliRunner()
 
@@ -74,7 +75,8 @@ def test_dry_run_enables_no_motor(tiny_bundle, tmp_path):
     )
     assert result.exit_code == 0, result.output
     run_summary = json.loads((out / "summary.json").read_text())
-    assert run_summary["prompt"] == "press the button" and run_summary["bridge"]["dry_run"]
+    # --task names the prompt: the tiny bundle lists no task_prompts, so the DIYRobot's own
+    assert run_summary["prompt"] == PROMPTS["press_button"] and run_summary["bridge"]["dry_run"]
     assert not run_summary["bridge"]["shutdown"]["parked"] and not run_summary["bridge"]["shutdown"]["damped"]
 
 
