@@ -23,6 +23,7 @@ is the pose measured at enable, whatever target the caller passes for it.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
@@ -597,8 +598,8 @@ class MotorBus:
         dead = set() if dead is None else dead
         self._receive(take, None, dead, tolerant)  # what arrived before these requests answers none of them
         sent: set[int] = set()
-        for i, frame in frames.items():
-            ch = self._channel_of[i]
+        for i in self._interleaved(frames):
+            frame, ch = frames[i], self._channel_of[i]
             if ch in dead:
                 continue
             msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=self._proto[i].extended_ids)
@@ -612,6 +613,15 @@ class MotorBus:
             self.frames_sent += 1
             sent.add(i)
         return self._receive(take, sent, dead, tolerant)
+
+    def _interleaved(self, frames: dict[int, Frame]) -> list[int]:
+        """The motors in send order: round robin over the channels. An adapter paces its own frames (the AT
+        adapter's 3 ms gap), so alternating channels lets those waits overlap: a cycle of two 7-motor arms
+        costs one arm's pacing, not both in turn."""
+        per_channel: dict[str, list[int]] = {}
+        for i in frames:
+            per_channel.setdefault(self._channel_of[i], []).append(i)
+        return [i for turn in itertools.zip_longest(*per_channel.values()) for i in turn if i is not None]
 
     def _receive(self, take, expected: set[int] | None, dead: set[str], tolerant: bool) -> set[int]:
         """Route incoming frames until ``expected`` all answered (None: only drain what is queued)."""

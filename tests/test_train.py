@@ -125,9 +125,15 @@ def test_train_is_deterministic_and_resumable(dataset, tmp_path):
     assert loaded.extra["step"] == 4 and loaded.config.num_experts == 4
 
 
-def test_dense_baseline_has_no_router(dataset, tmp_path):
+def test_dense_baseline_has_no_router_and_exports(dataset, tmp_path):
+    from export.exporter import export_bundle
+
     ckpt = train(dataset, None, tmp_path / "d.pt", TrainConfig(preset="tiny", routing="dense", steps=1, batch_size=2))
     assert ckpt.model.router is None and ckpt.config.num_experts == 0
+    # No router accuracy to record: None in the history (JSON has no NaN, and the manifest refuses it).
+    assert all(r["router_acc"] is None for r in load_checkpoint(tmp_path / "d.pt").extra["history"])
+    export_bundle(tmp_path / "d.pt", tmp_path / "bundle", steps=1, parity_count=1)
+    assert read_manifest(tmp_path / "bundle").config.num_experts == 0
 
 
 def test_a_trained_bundle_lists_the_prompts_it_was_trained_with(dataset, tmp_path):

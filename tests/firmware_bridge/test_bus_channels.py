@@ -2,6 +2,7 @@
 
 import itertools
 
+import can
 import numpy as np
 import pytest
 
@@ -96,3 +97,36 @@ def test_with_devices_replaces_a_device_and_refuses_unknown_channels():
     # Tables without [channels] keep working: a motor's channel name is its device, and can be redirected too.
     legacy = two_channel_table("")
     assert legacy.channels == () and legacy.with_devices({"a": "can3"}).channel("a") == ChannelSpec("a", None, "can3")
+
+
+def test_a_cycle_alternates_channels_so_each_adapters_pacing_overlaps_the_others():
+    """Two arms on two adapters: frames go a, b, a (not a, a, b), so the AT adapters' 3 ms gaps run side by side."""
+    tag = next(_names)
+    table = two_channel_table(
+        f'[channels.a]\ninterface = "virtual"\ndevice = "order-{tag}-a"\n[channels.b]\ninterface = "virtual"\ndevice = "order-{tag}-b"\n'
+    )
+    arms = [
+        VirtualRobstride([VirtualMotorSpec(m.motor_id, m.joint, m.ranges) for m in table.motors if m.channel == ch], f"order-{tag}-{ch}")
+        for ch in ("a", "b")
+    ]
+    sniffers = {ch: can.Bus(interface="virtual", channel=f"order-{tag}-{ch}") for ch in ("a", "b")}
+    for arm in arms:
+        arm.start()
+    try:
+        with MotorBus(table, "unused", period_s=0.01, reply_timeout_s=0.25) as bus:
+            bus.enable()
+            for sniffer in sniffers.values():  # forget the start-up traffic
+                while sniffer.recv(timeout=0) is not None:
+                    pass
+            bus.command(np.zeros(3))
+            control = []  # (time sent, channel) of each MIT control frame (type 1) of that one cycle
+            for ch, sniffer in sniffers.items():
+                while (msg := sniffer.recv(timeout=0.05)) is not None:
+                    if msg.arbitration_id >> 24 == 1:
+                        control.append((msg.timestamp, ch))
+        assert [ch for _, ch in sorted(control)] == ["a", "b", "a"]
+    finally:
+        for sniffer in sniffers.values():
+            sniffer.shutdown()
+        for arm in arms:
+            arm.stop()
