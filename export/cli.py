@@ -19,6 +19,7 @@ from rich.console import Console
 from kinrt_edge.cli_support import (
     ClusterSource,
     PresetName,
+    PromptFormatName,
     QuantizationName,
     RouterType,
     RoutingName,
@@ -168,22 +169,47 @@ def export_cmd(
     quantize: Optional[QuantizationName] = typer.Option(
         None, help="int8: write the int8 variant (ONNX Runtime dynamic quantization), checked against fp32."
     ),
+    tokenizer: Optional[Path] = typer.Option(
+        None,
+        help="PaliGemma SentencePiece model (paligemma_tokenizer.model) to carry in the bundle and prompt with as openpi does. "
+        "Default: one named paligemma_tokenizer.model or tokenizer.model next to the checkpoint, else the checkpoint's own tokenizer.",
+    ),
+    prompt_format: Optional[PromptFormatName] = typer.Option(
+        None, help="openpi's prompt layout with --tokenizer: pi05 (state in the prompt) or pi0; default: the one the model takes."
+    ),
+    checkpoint_tokenizer: bool = typer.Option(
+        False, "--checkpoint-tokenizer", help="Keep the checkpoint's own tokenizer even when a tokenizer model sits next to it."
+    ),
 ):
     """Fold the router and each top-1 expert into ONNX graphs, check parity against torch, write a bundle."""
     import os
 
-    from export import bundle_writer
+    from export import bundle_writer, tokenizer_file
     from export.exporter import export_bundle
     from export.quantize import quantize_bundle
 
     output = Path(os.path.abspath(output))  # `-o .` too has a parent to stage in
+    if tokenizer is not None and checkpoint_tokenizer:
+        raise typer.BadParameter("--tokenizer and --checkpoint-tokenizer exclude each other; pass one")
+    if tokenizer is None and not checkpoint_tokenizer and (tokenizer := tokenizer_file.beside_checkpoint(checkpoint)) is not None:
+        console.print(
+            f"using the tokenizer {tokenizer} found next to the checkpoint "
+            "(--tokenizer FILE to choose another, --checkpoint-tokenizer to keep the checkpoint's own)"
+        )
     bundle_writer.check_target(output, force)  # only a bundle or an empty folder is replaced; refused before any work
     bundle_writer.remove_stale_staging(output, ("fp32", *bundle_writer.STAGING_KINDS))
     output.parent.mkdir(parents=True, exist_ok=True)
     with console.status("exporting") as status, tempfile.TemporaryDirectory(dir=output.parent, prefix=f".{output.name}.fp32-") as tmp:
         fp32_dir = Path(tmp) / "fp32" if quantize else output
         manifest = export_bundle(
-            checkpoint, fp32_dir, steps=steps, force=force, parity_count=parity_samples, progress=lambda msg: status.update(msg)
+            checkpoint,
+            fp32_dir,
+            steps=steps,
+            force=force,
+            parity_count=parity_samples,
+            progress=lambda msg: status.update(msg),
+            tokenizer=tokenizer,
+            prompt_format=prompt_format,
         )
         if quantize:
             manifest = quantize_bundle(fp32_dir, output, force=force, progress=lambda msg: status.update(msg))

@@ -17,7 +17,7 @@ import onnx_ir as ir
 import onnxscript.optimizer
 import torch
 
-from export import bundle_writer
+from export import bundle_writer, tokenizer_file
 from export.checkpoint import Checkpoint, join_problems, load_checkpoint
 from export.graphs import ExpertGraph, FoldedFFN, PrefixGraph
 from export.parity import check_parity, parity_samples
@@ -66,7 +66,11 @@ def export_bundle(
     seed: int = 0,
     tolerance: float = FP32_TOLERANCE,
     progress: Callable[[str], None] = lambda msg: None,
+    tokenizer: str | Path | None = None,
+    prompt_format: str | None = None,
 ) -> Manifest:
+    """``tokenizer``: a SentencePiece `.model` file (PaliGemma's) the bundle carries and the runtime prompts with, in
+    openpi's ``prompt_format`` (default: the one the model's state_mode takes); None keeps the checkpoint's tokenizer."""
     out_dir = Path(out_dir)
     bundle_writer.check_target(out_dir, force)  # before loading: refusing must not wait for a large checkpoint
     bundle_writer.remove_stale_staging(out_dir)
@@ -84,6 +88,10 @@ def export_bundle(
         )
     if steps < 1:
         raise ExportError(f"--steps must be >= 1, got {steps}")
+    if tokenizer is not None:  # before the parity samples: they are tokenized through the bundle's own tokenizer
+        ckpt = replace(ckpt, tokenizer=tokenizer_file.load_for_model(tokenizer, cfg, prompt_format))
+    elif prompt_format is not None:
+        raise ExportError("--prompt-format applies to a SentencePiece tokenizer; pass --tokenizer paligemma_tokenizer.model too")
 
     samples = parity_samples(ckpt, parity_count, seed)
     prefix_inputs = list(prefix_input_names(cfg.state_mode))
@@ -108,6 +116,8 @@ def export_bundle(
         )
         bundle_writer.write_graph(prefix_ir, tmp, "prefix")
         sharing = bundle_writer.write_expert_graphs(expert_irs, tmp)
+        if tokenizer is not None:  # hashed into the manifest's files with the graphs by write_manifest
+            tokenizer_file.copy_into(ckpt.tokenizer, tokenizer, tmp)
         progress(f"checking parity against torch on {len(samples)} seeded observations")
         report = check_parity(ckpt, tmp / prefix_spec.file, [tmp / g.file for g in expert_specs], steps, samples)
         if not report.worst() <= tolerance or report.router_agreement < 1.0:  # `not <=`: NaN fails

@@ -29,11 +29,12 @@ import onnx_ir as ir
 import onnxruntime
 from onnx import helper, numpy_helper, shape_inference
 
-from export import bundle_writer
+from export import bundle_writer, tokenizer_file
 from kinrt_edge.bench import fidelity
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.core.errors import ExportError
 from kinrt_edge.core.manifest import Manifest, write_manifest
+from kinrt_edge.core.paligemma_tokenizer import PaliGemmaTokenizer
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import Policy
 
@@ -197,6 +198,8 @@ def quantize_bundle(
             _check_same_io(source, prefix_spec, expert_specs)
             bundle_writer.write_graph(prefix_ir, tmp, "prefix")
             sharing = bundle_writer.write_expert_graphs(expert_irs, tmp)
+            if isinstance(source.tokenizer, PaliGemmaTokenizer):  # the variant prompts with the same model file
+                tokenizer_file.copy_into(source.tokenizer, source.path(source.tokenizer.file), tmp)
         details = {
             "tool": f"onnxruntime.quantization.quantize_dynamic (onnxruntime {onnxruntime.__version__})",
             "weights": "int8, symmetric, per output channel",

@@ -19,6 +19,7 @@ from firmware_bridge.errors import BridgeError
 from kinrt_edge.core.config import PRESETS, ROUTINGS
 from kinrt_edge.core.errors import ConfigError, KinRTError
 from kinrt_edge.core.manifest import QUANTIZATIONS
+from kinrt_edge.core.paligemma_tokenizer import FORMATS as PROMPT_FORMATS
 from kinrt_edge.core.tasks import resolve_tasks
 from kinrt_edge.core.text import shorten
 from kinrt_edge.core.transforms import StateMode
@@ -111,5 +112,6 @@ RoutingName = Literal[ROUTINGS]
 QuantizationName = Literal[QUANTIZATIONS]
 ClusterSource = Literal[SOURCES]
 StateModeName = Literal[tuple(m.value for m in StateMode)]
+PromptFormatName = Literal[PROMPT_FORMATS]  # openpi's prompt layouts (SentencePiece tokenizer)
 RouterType = Literal["linear", "mlp"]
 CanInterface = Literal[tuple(sorted(can.interfaces.VALID_INTERFACES))]  # python-can's, in this install

@@ -5,6 +5,7 @@
       prefix.onnx  + prefix.data            vision + prefix stream + router
       expert_<k>.onnx + expert_<k>.data     expert k's folded FFN weights (the part that differs)
       experts_shared.data                   weights every expert graph shares, stored once
+      paligemma_tokenizer.model             only with a SentencePiece tokenizer (openpi's prompts; paligemma_tokenizer.py)
 
 `Manifest` is the typed form; `read_manifest` and `write_manifest` are its only reader and writer, and
 `manifest_schema.SCHEMA` its JSON Schema. The graphs' input and output names, and the shapes a config implies
@@ -25,6 +26,9 @@ from kinrt_edge.core.config import KinRTConfig
 from kinrt_edge.core.errors import BundleError, KinRTError
 from kinrt_edge.core.fsio import atomic_write, sha256_file
 from kinrt_edge.core.graph_io import DTYPES, GraphSpec, TensorSpec, expected_io
+from kinrt_edge.core.paligemma_tokenizer import TYPE as PALIGEMMA_TYPE
+from kinrt_edge.core.paligemma_tokenizer import PaliGemmaTokenizer
+from kinrt_edge.core.tokenizer import TYPE as WORD_TYPE
 from kinrt_edge.core.tokenizer import Tokenizer
 from kinrt_edge.core.transforms import NormStats, ObservationTransform
 
@@ -76,7 +80,7 @@ class Manifest:
     delta_mask: tuple[bool, ...]  # True: that joint's actions are relative to the state
     state_stats: NormStats
     action_stats: NormStats
-    tokenizer: Tokenizer
+    tokenizer: Tokenizer | PaliGemmaTokenizer
     prefix: GraphSpec
     experts: tuple[GraphSpec, ...]
     parity: dict  # figures of the export's parity check against torch
@@ -99,6 +103,12 @@ class Manifest:
     image_size = property(lambda self: self.config.image_size)
     max_tokens = property(lambda self: self.config.max_tokens)
     num_experts = property(lambda self: len(self.experts))
+
+    @property
+    def required_files(self) -> list[str]:
+        """The files the runtime reads besides the manifest: the graphs, and a SentencePiece tokenizer's model."""
+        tokenizer = [self.tokenizer.file] if isinstance(self.tokenizer, PaliGemmaTokenizer) else []
+        return [self.prefix.file, *(g.file for g in self.experts), *tokenizer]
 
     def path(self, name: str) -> Path:
         if self.root is None:
@@ -169,7 +179,7 @@ class Manifest:
                 delta_mask=tuple(bool(b) for b in data["delta_mask"]),
                 state_stats=NormStats.from_dict(data["norm_stats"]["state"]),
                 action_stats=NormStats.from_dict(data["norm_stats"]["actions"]),
-                tokenizer=Tokenizer.from_spec(data["tokenizer"]),
+                tokenizer=_tokenizer(data["tokenizer"], root),
                 prefix=_graph(graphs["prefix"]),
                 experts=tuple(_graph(g) for g in graphs["experts"]),
                 parity=dict(data["parity"]),
@@ -185,6 +195,8 @@ class Manifest:
             )
         except KeyError as err:
             raise BundleError(f"{where} lacks {err.args[0]!r}; re-export the bundle") from None
+        except BundleError:  # already says what is wrong with which file (a missing or altered tokenizer file)
+            raise
         except (TypeError, ValueError, AttributeError, KinRTError) as err:
             raise BundleError(f"{where} is malformed ({err}); re-export the bundle") from None
         manifest._check()
@@ -218,8 +230,17 @@ class Manifest:
         cameras = self.camera_names
         if not cameras or len(set(cameras)) != len(cameras) or not all(isinstance(c, str) and c for c in cameras):
             problems.append(f"config.camera_names {list(cameras)} are not distinct non-empty names")
-        if self.tokenizer.vocab_size != cfg.vocab_size:
-            problems.append(f"tokenizer vocabulary {self.tokenizer.vocab_size} != config.vocab_size {cfg.vocab_size}")
+        tok = self.tokenizer
+        if isinstance(tok, PaliGemmaTokenizer):
+            # the embedding table must hold every id the model file can produce (PaliGemma's table is its vocabulary)
+            if tok.vocab_size > cfg.vocab_size:
+                problems.append(f"tokenizer {tok.file} has {tok.vocab_size} pieces, more than config.vocab_size {cfg.vocab_size}")
+            if tok.state_in_prompt != (cfg.state_mode == "tokens"):
+                problems.append(
+                    f"tokenizer format {tok.format!r} does not fit config.state_mode {cfg.state_mode!r} (pi05: tokens, pi0: linear)"
+                )
+        elif tok.vocab_size != cfg.vocab_size:
+            problems.append(f"tokenizer vocabulary {tok.vocab_size} != config.vocab_size {cfg.vocab_size}")
         if self.quantization is not None and self.quantization not in QUANTIZATIONS:
             problems.append(f"unknown quantization {self.quantization!r}")
         # a listed prompt the model cannot take would fail on the first chunk of that task's episode
@@ -249,7 +270,13 @@ class Manifest:
 
 
 def contract_digest(
-    config: KinRTConfig, steps: int, joint_names, delta_mask, state_stats: NormStats, action_stats: NormStats, tokenizer: Tokenizer
+    config: KinRTConfig,
+    steps: int,
+    joint_names,
+    delta_mask,
+    state_stats: NormStats,
+    action_stats: NormStats,
+    tokenizer: Tokenizer | PaliGemmaTokenizer,
 ) -> str:
     """sha256 of what the graphs were exported for: config, steps, joint order, delta mask, norm stats, tokenizer.
 
@@ -266,6 +293,18 @@ def contract_digest(
         "tokenizer": tokenizer.spec(),
     }
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def _tokenizer(spec, root: Path | None) -> Tokenizer | PaliGemmaTokenizer:
+    """The tokenizer a manifest names: SentencePiece (its model file in the bundle) or the word-level one (older bundles)."""
+    if isinstance(spec, dict) and spec.get("type") == PALIGEMMA_TYPE:
+        return PaliGemmaTokenizer.from_spec(spec, root)
+    if isinstance(spec, dict) and spec.get("type") == WORD_TYPE:
+        return Tokenizer.from_spec(spec)
+    kind = spec.get("type") if isinstance(spec, dict) else spec
+    raise BundleError(
+        f"unknown tokenizer type {kind!r} in the manifest; this kinrt-edge reads {[WORD_TYPE, PALIGEMMA_TYPE]} (upgrade kinrt-edge or re-export the bundle)"
+    )
 
 
 def _bare(name: str) -> str:

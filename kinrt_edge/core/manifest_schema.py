@@ -6,6 +6,9 @@ from __future__ import annotations
 
 from kinrt_edge.core.graph_io import DTYPES, EXPERT_INPUTS, EXPERT_OUTPUTS, PREFIX_INPUTS, PREFIX_OUTPUTS, STATE_INPUT
 from kinrt_edge.core.manifest import FORMAT_VERSION, KIND, QUANTIZATIONS, REQUIRED
+from kinrt_edge.core.paligemma_tokenizer import FORMATS as PALIGEMMA_FORMATS
+from kinrt_edge.core.paligemma_tokenizer import TYPE as PALIGEMMA_TYPE
+from kinrt_edge.core.tokenizer import TYPE as WORD_TYPE
 
 _FILE_NAME = {"type": "string", "pattern": r"^[^/\\]+$", "not": {"enum": [".", ".."]}}
 _FLOATS = {"type": "array", "items": {"type": "number"}, "minItems": 1}
@@ -75,7 +78,24 @@ SCHEMA = {
             "additionalProperties": False,
             "properties": {"state": _STATS, "actions": _STATS},
         },
-        "tokenizer": {"type": "object", "required": ["type", "words"]},
+        # the word-level tokenizer (its word list inline) or SentencePiece (its model file in the bundle, listed in files)
+        "tokenizer": {
+            "oneOf": [
+                {"type": "object", "required": ["type", "words"], "properties": {"type": {"const": WORD_TYPE}}},
+                {
+                    "type": "object",
+                    "required": ["type", "file", "format", "vocab_size", "sha256"],
+                    "additionalProperties": False,
+                    "properties": {
+                        "type": {"const": PALIGEMMA_TYPE},
+                        "file": _FILE_NAME,
+                        "format": {"enum": list(PALIGEMMA_FORMATS)},
+                        "vocab_size": {"type": "integer", "minimum": 1},
+                        "sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
+                    },
+                },
+            ]
+        },
         "graphs": {
             "type": "object",
             "required": ["prefix", "experts"],

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from kinrt_edge.core.errors import ConfigError, ObservationError
+from kinrt_edge.core.paligemma_tokenizer import PaliGemmaTokenizer
 from kinrt_edge.core.tokenizer import Tokenizer
 
 EPS = 1e-6
@@ -172,7 +173,7 @@ class ObservationTransform:
     camera_names: tuple[str, ...]
     image_size: int
     max_tokens: int
-    tokenizer: Tokenizer
+    tokenizer: Tokenizer | PaliGemmaTokenizer  # the same interface: tokenize, length, spec, vocab_size
     state_stats: NormStats
     action_stats: NormStats
     norm_mode: NormMode
@@ -184,7 +185,9 @@ class ObservationTransform:
         object.__setattr__(self, "state_mode", StateMode.parse(self.state_mode))
 
     @classmethod
-    def for_model(cls, config, tokenizer: Tokenizer, state_stats: NormStats, action_stats: NormStats, delta_mask) -> ObservationTransform:
+    def for_model(
+        cls, config, tokenizer: Tokenizer | PaliGemmaTokenizer, state_stats: NormStats, action_stats: NormStats, delta_mask
+    ) -> ObservationTransform:
         """The transforms of a model with this config (a KinRTConfig): what export, training and the runtime share."""
         return cls(
             camera_names=tuple(config.camera_names),

@@ -18,14 +18,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 from rich.console import Console
 from rich.markup import escape
 
 from firmware_bridge.errors import MotorTableError
 from firmware_bridge.motor_table import MotorTable
 from kinrt_edge.core import tasks
-from kinrt_edge.core.errors import ConfigError, ObservationError
+from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.core.fsio import write_json
 from kinrt_edge.core.joints import CAMERA_ALIASES
 from kinrt_edge.core.manifest import read_manifest
@@ -115,14 +114,14 @@ def check_prompt(prompt: object) -> str:
 
 def check_prompt_fits(prompt: str, policy: Policy) -> None:
     """Refuse a prompt the policy's tokenizer cannot take, as it would on the first chunk with the motors enabled."""
-    try:
-        # The policy's own template and state tokens; the state's value does not change the count.
-        policy.transform.prompt_tokens(prompt, np.zeros(policy.manifest.action_dim))
-    except ObservationError:  # its message quotes the whole prompt
+    # The policy's own template and state, at the longest state: a SentencePiece prompt writes the state in digits,
+    # so its length depends on the state's value (the word tokenizer's does not).
+    manifest = policy.manifest
+    if manifest.tokenizer.length(prompt, manifest.config.prompt_state_tokens) > manifest.max_tokens:
         raise ConfigError(
             f"the prompt {repr(shorten(prompt))} ({len(prompt)} characters) does not fit the policy: it takes at most "
-            f"{policy.manifest.max_tokens} tokens with the template and state; shorten it"
-        ) from None
+            f"{manifest.max_tokens} tokens with the template and state; shorten it"
+        )
 
 
 def resolve_prompt(prompt: str | None, task: str, bundle: Path | None = None) -> str:

@@ -32,11 +32,11 @@ def resolve_bundle(bundle: Path | None) -> Path:
 
 def verify_files(manifest: Manifest) -> None:
     """The folder holds exactly the files the manifest lists, each a regular file (no symlink out of the bundle) with its
-    recorded size and sha256, and every graph is among them. ONNX Runtime reads external data only from inside the
-    graph's folder, so everything a graph reads is listed and hashed."""
-    for name in [manifest.prefix.file, *(g.file for g in manifest.experts)]:
+    recorded size and sha256, and every graph (and a SentencePiece tokenizer's model) is among them. ONNX Runtime reads
+    external data only from inside the graph's folder, so everything a graph reads is listed and hashed."""
+    for name in manifest.required_files:
         if name not in manifest.files:
-            raise BundleError(f"{manifest.root}: graph {name} is not listed in {MANIFEST_NAME}'s files; re-export the bundle")
+            raise BundleError(f"{manifest.root}: {name} is not listed in {MANIFEST_NAME}'s files; re-export the bundle")
     unlisted = sorted(p.name for p in manifest.root.iterdir() if p.name != MANIFEST_NAME and p.name not in manifest.files)
     if unlisted:
         raise BundleError(

@@ -1,0 +1,286 @@
+"""openpi / KinRT JAX checkpoints: an Orbax ``<step>/params`` tree read into this repository's KinRTPolicy.
+
+    step = Path("checkpoints/kinrt_full_diyrobot/exp/8000")
+    params = read_params(step)                     # {"PaliGemma/llm/layers/attn/q_einsum/w": array, ...}
+    config = infer_config(params)                  # widths, depth, heads, experts, router form: from the shapes
+    policy = load_policy(params, config)           # every leaf mapped, or OpenpiImportError naming the leaves
+
+openpi's pi0.5 and the public KinRT code (its fork of openpi) share one parameter tree
+(``../shared/reference/kinrt-code-facts.md`` section 2): SigLIP under ``PaliGemma/img``, the two
+Gemma streams under ``PaliGemma/llm`` with the action expert's leaves suffixed ``_1`` and a leading
+depth axis (``nn.scan``), KinRT's experts under ``layers/moe_1/expert_<k>`` and its router under
+``global_router_1``. LoRA factors are merged into the weights they adapt (alpha = rank: scale 1).
+The math these weights run in is ``export/model.py``'s, checked against openpi's own outputs by
+``tests/test_openpi_import.py``.
+
+Reading Orbax needs JAX (``pip install 'kinrt-edge[jax]'``); nothing here is imported by the edge runtime.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from export.model import KinRTPolicy
+from kinrt_edge.core.config import KinRTConfig
+from kinrt_edge.core.errors import KinRTError
+from kinrt_edge.core.transforms import NormStats
+
+LLM, IMG = "PaliGemma/llm", "PaliGemma/img"
+ENCODER = f"{IMG}/Transformer/encoderblock"
+
+
+class OpenpiImportError(KinRTError):
+    """An openpi / KinRT checkpoint this importer cannot map, or not such a checkpoint at all."""
+
+
+def is_openpi_checkpoint(path: str | Path) -> bool:
+    """A step directory (``<step>/params/_METADATA``) or its ``params`` directory itself."""
+    path = Path(path)
+    return (path / "params" / "_METADATA").is_file() or ((path / "_METADATA").is_file() and path.name == "params")
+
+
+def params_dir(path: str | Path) -> Path:
+    path = Path(path)
+    return path if path.name == "params" and (path / "_METADATA").is_file() else path / "params"
+
+
+def read_params(path: str | Path) -> dict[str, np.ndarray]:
+    """The checkpoint's leaves as float32 numpy arrays by path, Orbax's ``params`` item and trailing ``value`` stripped."""
+    try:
+        import jax
+        import orbax.checkpoint as ocp
+    except ImportError:
+        raise OpenpiImportError("reading an openpi / KinRT JAX checkpoint needs JAX and Orbax: pip install 'kinrt-edge[jax]'") from None
+    where = params_dir(path)
+    if not (where / "_METADATA").is_file():
+        raise OpenpiImportError(f"{path}: no Orbax params tree (expected {where}/_METADATA); give the checkpoint's <step> directory")
+    with ocp.PyTreeCheckpointer() as checkpointer:
+        tree = checkpointer.metadata(where).tree
+        restore = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
+        restored = checkpointer.restore(where, ocp.args.PyTreeRestore(item=tree, restore_args=restore))
+    leaves = {}
+    for key_path, value in jax.tree_util.tree_flatten_with_path(restored)[0]:
+        keys = [str(getattr(k, "key", getattr(k, "idx", k))) for k in key_path]
+        if keys and keys[0] == "params":  # openpi saves {"params": state}
+            keys = keys[1:]
+        if keys and keys[-1] == "value":  # nnx.State leaves (restore_params strips them too)
+            keys = keys[:-1]
+        leaves["/".join(keys)] = np.asarray(value, dtype=np.float32)  # bf16 checkpoints (as served) widen exactly
+    return merge_lora(leaves)
+
+
+def merge_lora(leaves: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Fold LoRA factors into their weights: ``w + a @ b`` (openpi's alpha = rank, so the scale is 1)."""
+    merged = dict(leaves)
+    for name in [n for n in leaves if n.endswith("lora_a")]:
+        a, b_name = leaves[name], name[: -len("lora_a")] + "lora_b"
+        if b_name not in leaves:
+            raise OpenpiImportError(f"LoRA factor {name} has no {b_name}")
+        # einsum weights: <w>/lora_a beside <w>/w; FFN weights: <name>_lora_a beside <name>
+        base = name[: -len("/lora_a")] + "/w" if name.endswith("/lora_a") else name[: -len("_lora_a")]
+        if base not in leaves:
+            raise OpenpiImportError(f"LoRA factor {name} adapts {base}, which the checkpoint does not have")
+        delta = np.matmul(a, leaves[b_name])
+        if delta.shape != leaves[base].shape:
+            raise OpenpiImportError(f"LoRA {name} @ {b_name} has shape {delta.shape}, {base} has {leaves[base].shape}")
+        merged[base] = leaves[base] + delta
+        del merged[name], merged[b_name]
+    return merged
+
+
+def infer_config(params: dict[str, np.ndarray], *, horizon: int = 50, max_tokens: int = 200, control_hz: float = 20.0) -> KinRTConfig:
+    """The model configuration the tree's shapes imply (what they cannot say: ``horizon``, ``max_tokens``, rate)."""
+    need = lambda name: _leaf(params, name)  # noqa: E731
+    if "state_proj/kernel" in params or "action_time_mlp_in/kernel" in params:
+        raise OpenpiImportError("this is a pi0 checkpoint (state_proj, action_time_mlp_*); only pi0.5 checkpoints are imported so far")
+    if any(n.startswith(f"{LLM}/global_router_1/scale_adapter") for n in params):
+        raise OpenpiImportError("this is a KinRT AdaMoE checkpoint (global_router_1/scale_adapter), which is not supported")
+    patch = need(f"{IMG}/embedding/kernel")  # (p, p, 3, vit_width)
+    tokens = need(f"{IMG}/pos_embedding").shape[1]
+    side = int(round(tokens**0.5))
+    if side * side != tokens:
+        raise OpenpiImportError(f"{IMG}/pos_embedding holds {tokens} positions, not a square grid of patches")
+    q = need(f"{LLM}/layers/attn/q_einsum/w")  # (depth, heads, width, head_dim)
+    kv = need(f"{LLM}/layers/attn/kv_einsum/w")  # (depth, 2, kv_heads, width, head_dim)
+    experts = sorted({int(m.group(1)) for n in params if (m := re.match(rf"{LLM}/layers/moe_1/expert_(\d+)/", n))})
+    if experts != list(range(len(experts))):
+        raise OpenpiImportError(f"expert indices {experts} are not 0..{len(experts) - 1}")
+    router = {}
+    if experts:
+        hidden = need(f"{LLM}/global_router_1/context_proj/kernel").shape[1]
+        router = dict(num_experts=len(experts), top_k=1, router_type="mlp", router_hidden=hidden)
+    else:
+        router = dict(num_experts=0)
+    return KinRTConfig(
+        image_size=side * patch.shape[0],
+        patch_size=patch.shape[0],
+        vit_width=patch.shape[3],
+        vit_depth=need(f"{ENCODER}/LayerNorm_0/scale").shape[0],
+        vit_heads=need(f"{ENCODER}/MultiHeadDotProductAttention_0/query/kernel").shape[2],
+        vit_mlp_dim=need(f"{ENCODER}/MlpBlock_0/Dense_0/kernel").shape[2],
+        width=q.shape[2],
+        depth=q.shape[0],
+        num_heads=q.shape[1],
+        num_kv_heads=kv.shape[2],
+        head_dim=q.shape[3],
+        mlp_dim=need(f"{LLM}/layers/mlp/linear").shape[1],
+        max_tokens=max_tokens,
+        vocab_size=need(f"{LLM}/embedder/input_embedding").shape[0],
+        expert_width=need(f"{LLM}/layers/attn/q_einsum_1/w").shape[2],
+        expert_mlp_dim=need(f"{LLM}/layers/mlp_1/linear").shape[1],
+        horizon=horizon,
+        action_dim=need("action_in_proj/kernel").shape[0],
+        state_mode="tokens",  # pi0.5: the discretized state is written into the prompt
+        norm_mode="quantile",
+        action_mode="absolute",  # a delta mask is a data transform of the training config, not in the weights
+        control_hz=control_hz,
+        **router,
+    )
+
+
+def load_policy(params: dict[str, np.ndarray], config: KinRTConfig) -> KinRTPolicy:
+    """A KinRTPolicy holding the checkpoint's weights; refuses leaves it did not expect or did not find, and wrong shapes."""
+    mapped, used = _state_dict(params, config)
+    unused = sorted(set(params) - used)
+    if unused:
+        raise OpenpiImportError(f"{len(unused)} checkpoint leaves are not mapped onto the model: {', '.join(unused[:12])}")
+    model = KinRTPolicy(config)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(mapped))
+    if missing:
+        raise OpenpiImportError(f"{len(missing)} model parameters have no checkpoint leaf: {', '.join(missing[:12])}")
+    wrong = [f"{k} {tuple(v.shape)} (model {tuple(expected[k].shape)})" for k, v in mapped.items() if v.shape != expected[k].shape]
+    if wrong:
+        raise OpenpiImportError(f"shapes differ from the config inferred from the tree: {'; '.join(wrong[:8])}")
+    model.load_state_dict(mapped, strict=True)
+    return model.eval()
+
+
+def read_norm_stats(step: str | Path, asset_id: str | None = None) -> tuple[str, NormStats, NormStats]:
+    """``assets/<asset_id>/norm_stats.json`` next to the params: (asset id, state stats, action stats)."""
+    assets = Path(step) / "assets"
+    found = sorted(p.parent.name for p in assets.glob("*/norm_stats.json")) if assets.is_dir() else []
+    if asset_id is None:
+        if len(found) != 1:
+            listed = ", ".join(found) or "none"
+            raise OpenpiImportError(
+                f"{assets}: need exactly one assets/<asset_id>/norm_stats.json (found: {listed}); name one with --asset-id"
+            )
+        asset_id = found[0]
+    path = assets / asset_id / "norm_stats.json"
+    try:
+        stats = json.loads(path.read_text())["norm_stats"]
+        state, actions = (
+            NormStats(**{k: np.asarray(stats[part][k], np.float32) for k in ("mean", "std", "q01", "q99")}) for part in ("state", "actions")
+        )
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise OpenpiImportError(f"{path}: not an openpi norm_stats.json ({type(err).__name__}: {err})") from None
+    return asset_id, state, actions
+
+
+# --- the mapping -----------------------------------------------------------------------------------------
+
+
+def _leaf(params: dict[str, np.ndarray], name: str) -> np.ndarray:
+    if name not in params:
+        raise OpenpiImportError(f"the checkpoint has no leaf {name}: not an openpi pi0.5 / KinRT params tree?")
+    return params[name]
+
+
+def _state_dict(params: dict[str, np.ndarray], cfg: KinRTConfig) -> tuple[dict[str, torch.Tensor], set[str]]:
+    used: set[str] = set()
+    out: dict[str, torch.Tensor] = {}
+
+    def take(name: str) -> np.ndarray:
+        used.add(name)
+        return _leaf(params, name)
+
+    def put(key: str, value: np.ndarray) -> None:
+        out[key] = torch.from_numpy(np.ascontiguousarray(value, dtype=np.float32))
+
+    def dense(key: str, name: str, bias: bool = True) -> None:  # flax Dense (in, out) -> torch Linear (out, in)
+        put(f"{key}.weight", take(f"{name}/kernel").T)
+        if bias:
+            put(f"{key}.bias", take(f"{name}/bias"))
+
+    # SigLIP: conv stem (HWIO -> OIHW), learned positions, scanned encoder blocks, final LayerNorm, head = projector
+    put("vision.patch.weight", take(f"{IMG}/embedding/kernel").transpose(3, 2, 0, 1))
+    put("vision.patch.bias", take(f"{IMG}/embedding/bias"))
+    put("vision.positions", take(f"{IMG}/pos_embedding")[0])
+    attn = f"{ENCODER}/MultiHeadDotProductAttention_0"
+    for i in range(cfg.vit_depth):
+        v = f"vision.layers.{i}"
+        for ln, name in (("ln1", "LayerNorm_0"), ("ln2", "LayerNorm_1")):
+            put(f"{v}.{ln}.weight", take(f"{ENCODER}/{name}/scale")[i])
+            put(f"{v}.{ln}.bias", take(f"{ENCODER}/{name}/bias")[i])
+        # query/key/value (width, heads, hd) -> one fused (3 * width, width) projection, q then k then v
+        put(
+            f"{v}.qkv.weight",
+            np.concatenate([take(f"{attn}/{p}/kernel")[i].reshape(cfg.vit_width, -1).T for p in ("query", "key", "value")]),
+        )
+        put(f"{v}.qkv.bias", np.concatenate([take(f"{attn}/{p}/bias")[i].reshape(-1) for p in ("query", "key", "value")]))
+        put(f"{v}.out.weight", take(f"{attn}/out/kernel")[i].reshape(-1, cfg.vit_width).T)  # (heads, hd, width)
+        put(f"{v}.out.bias", take(f"{attn}/out/bias")[i])
+        for fc, name in (("fc1", "Dense_0"), ("fc2", "Dense_1")):
+            put(f"{v}.{fc}.weight", take(f"{ENCODER}/MlpBlock_0/{name}/kernel")[i].T)
+            put(f"{v}.{fc}.bias", take(f"{ENCODER}/MlpBlock_0/{name}/bias")[i])
+    put("vision.post_ln.weight", take(f"{IMG}/Transformer/encoder_norm/scale"))
+    put("vision.post_ln.bias", take(f"{IMG}/Transformer/encoder_norm/bias"))
+    dense("projector", f"{IMG}/head")
+
+    # Gemma: embedding, then per layer the prefix stream (no suffix) and the action expert (suffix _1)
+    put("embed.weight", take(f"{LLM}/embedder/input_embedding"))
+    layers = f"{LLM}/layers"
+    for i in range(cfg.depth):
+        for stream, sfx in ((f"prefix_layers.{i}", ""), (f"expert_layers.{i}", "_1")):
+            q = take(f"{layers}/attn/q_einsum{sfx}/w")[i]  # (heads, width, hd)
+            kv = take(f"{layers}/attn/kv_einsum{sfx}/w")[i]  # (2, kv_heads, width, hd)
+            o = take(f"{layers}/attn/attn_vec_einsum{sfx}/w")[i]  # (heads, hd, width)
+            put(f"{stream}.attn.q.weight", q.transpose(0, 2, 1).reshape(-1, q.shape[1]))
+            put(f"{stream}.attn.k.weight", kv[0].transpose(0, 2, 1).reshape(-1, kv.shape[2]))
+            put(f"{stream}.attn.v.weight", kv[1].transpose(0, 2, 1).reshape(-1, kv.shape[2]))
+            put(f"{stream}.attn.o.weight", o.reshape(-1, o.shape[2]).T)
+        p = f"prefix_layers.{i}"
+        put(f"{p}.input_norm.weight", take(f"{layers}/pre_attention_norm/scale")[i])
+        put(f"{p}.post_attn_norm.weight", take(f"{layers}/pre_ffw_norm/scale")[i])
+        _geglu(put, f"{p}.mlp", take(f"{layers}/mlp/gating_einsum")[i], take(f"{layers}/mlp/linear")[i])
+        e = f"expert_layers.{i}"
+        for norm, name in (("input_norm", "pre_attention_norm_1"), ("post_attn_norm", "pre_ffw_norm_1")):
+            put(f"{e}.{norm}.dense.weight", take(f"{layers}/{name}/Dense_0/kernel")[i].T)
+            put(f"{e}.{norm}.dense.bias", take(f"{layers}/{name}/Dense_0/bias")[i])
+        _geglu(put, f"{e}.ffn.shared", take(f"{layers}/mlp_1/gating_einsum")[i], take(f"{layers}/mlp_1/linear")[i])
+        for k in range(cfg.num_experts):
+            moe = f"{layers}/moe_1/expert_{k}"
+            _geglu(put, f"{e}.ffn.experts.{k}", take(f"{moe}/gating_einsum")[i], take(f"{moe}/linear")[i])
+    put("prefix_norm.weight", take(f"{LLM}/final_norm/scale"))
+    dense("expert_norm.dense", f"{LLM}/final_norm_1/Dense_0")
+    if cfg.num_experts:
+        dense("router.net.0", f"{LLM}/global_router_1/context_proj")
+        dense("router.net.1", f"{LLM}/global_router_1/router", bias=False)
+    for name in ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out"):
+        dense(name, name)
+    return out, used
+
+
+def _geglu(put, key: str, gating: np.ndarray, linear: np.ndarray) -> None:
+    """Gemma's gating_einsum (2, width, hidden) = [gate, up]; linear (hidden, width) = down."""
+    put(f"{key}.gate.weight", gating[0].T)
+    put(f"{key}.up.weight", gating[1].T)
+    put(f"{key}.down.weight", linear.T)
+
+
+def describe(config: KinRTConfig) -> str:
+    """One line naming what was found, for the CLI."""
+    kind = f"KinRT MoE ({config.num_experts} experts, top-{config.top_k}, two-layer router)" if config.num_experts else "dense pi0.5"
+    c = dataclasses.asdict(config)
+    return (
+        f"openpi JAX checkpoint, {kind}: SigLIP {c['vit_width']}x{c['vit_depth']} patch {c['patch_size']} at {c['image_size']} px, "
+        f"prefix {c['width']}x{c['depth']}, expert {c['expert_width']}, {c['num_heads']} heads / {c['num_kv_heads']} KV / "
+        f"head_dim {c['head_dim']}, vocab {c['vocab_size']}, action_dim {c['action_dim']}"
+    )
