@@ -49,7 +49,7 @@ class Checkpoint:
 
     def problems(self) -> list[str]:
         """What makes this checkpoint unfit to export: non-finite weights or statistics (each named)."""
-        return weight_problems(self.model.state_dict()) + stats_problems(self.state_stats, self.action_stats, self.config.action_dim)
+        return weight_problems(self.model.state_dict()) + stats_problems(self.state_stats, self.action_stats, len(self.joint_names))
 
     def transform(self) -> ObservationTransform:
         """The observation/action transforms of this checkpoint: the ones its bundle's manifest will give the runtime."""
@@ -153,7 +153,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         state_stats, action_stats = NormStats.from_dict(stats["state"]), NormStats.from_dict(stats["actions"])
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{path}: norm_stats is malformed ({err!r}); re-save the checkpoint with save_checkpoint") from None
-    problems = stats_problems(state_stats, action_stats, cfg.action_dim)
+    problems = stats_problems(state_stats, action_stats, len(payload["joint_names"]))
     if problems:
         raise CheckpointError(f"{path}: {join_problems(problems)}; {STATS_HINT}")
     return Checkpoint(

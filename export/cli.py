@@ -17,6 +17,7 @@ import typer
 from rich.console import Console
 
 from kinrt_edge.cli_support import (
+    ActionModeName,
     ClusterSource,
     PresetName,
     PromptFormatName,
@@ -27,6 +28,7 @@ from kinrt_edge.cli_support import (
     clear_errors,
     console,
 )
+from kinrt_edge.core.errors import ExportError
 from kinrt_edge.plugins import missing_extra
 
 
@@ -159,7 +161,9 @@ def train_cmd(
 
 
 def export_cmd(
-    checkpoint: Path = typer.Argument(..., help="ckpt.pt from `init-checkpoint` or `train`."),
+    checkpoint: Path = typer.Argument(
+        ..., help="ckpt.pt from `init-checkpoint` or `train`, or an openpi / KinRT JAX checkpoint's <step> directory (Orbax params)."
+    ),
     output: Path = typer.Option(..., "-o", "--output", help="Bundle folder to write."),
     steps: int = typer.Option(10, min=1, help="Fixed number of Euler denoising steps unrolled into each expert graph."),
     force: bool = typer.Option(
@@ -180,11 +184,16 @@ def export_cmd(
     checkpoint_tokenizer: bool = typer.Option(
         False, "--checkpoint-tokenizer", help="Keep the checkpoint's own tokenizer even when a tokenizer model sits next to it."
     ),
+    asset_id: Optional[str] = typer.Option(None, help="openpi: the assets/<asset_id>/norm_stats.json to use (default: the only one)."),
+    action_mode: ActionModeName = typer.Option(
+        "delta",
+        help="openpi: delta if the model was trained on arm joints relative to the state (KinRT's DIYRobot configs), else absolute.",
+    ),
 ):
     """Fold the router and each top-1 expert into ONNX graphs, check parity against torch, write a bundle."""
     import os
 
-    from export import bundle_writer, tokenizer_file
+    from export import bundle_writer, sources, tokenizer_file
     from export.exporter import export_bundle
     from export.quantize import quantize_bundle
 
@@ -198,6 +207,16 @@ def export_cmd(
         )
     bundle_writer.check_target(output, force)  # only a bundle or an empty folder is replaced; refused before any work
     bundle_writer.remove_stale_staging(output, ("fp32", *bundle_writer.STAGING_KINDS))
+    source = sources.detect(checkpoint)
+    console.print(f"{checkpoint}: {source.kind.value}")
+    if source.kind is not sources.SourceKind.KINRT_EDGE:
+        if tokenizer is None:
+            raise ExportError(
+                f"a {source.kind.value} prompts with PaliGemma's SentencePiece tokenizer: pass --tokenizer paligemma_tokenizer.model "
+                "(openpi's file, gs://big_vision/paligemma_tokenizer.model), or put it next to the checkpoint"
+            )
+        with console.status("reading the checkpoint"):
+            checkpoint = sources.load_source(source, asset_id=asset_id, action_mode=action_mode)
     output.parent.mkdir(parents=True, exist_ok=True)
     with console.status("exporting") as status, tempfile.TemporaryDirectory(dir=output.parent, prefix=f".{output.name}.fp32-") as tmp:
         fp32_dir = Path(tmp) / "fp32" if quantize else output

@@ -44,7 +44,7 @@ def parity_samples(ckpt: Checkpoint, n: int, seed: int) -> list[ParitySample]:
     samples = []
     for i in range(n):
         # a raw joint state anywhere in the data's range, from a normalized one in [-1, 1]
-        state = ckpt.state_stats.unnormalize(rng.uniform(-1, 1, cfg.action_dim), cfg.norm_mode)
+        state = ckpt.state_stats.unnormalize(rng.uniform(-1, 1, len(ckpt.joint_names)), cfg.norm_mode)
         images = {name: rng.integers(0, 256, (S, S, 3), dtype=np.uint8) for name in cfg.camera_names}
         if i == 1 and len(images) > 1:
             images.pop(cfg.camera_names[-1])  # a missing camera must be masked out, not averaged in

@@ -34,8 +34,11 @@ def prompt_format_for(config: KinRTConfig, requested: str | None) -> str:
     return fitting
 
 
-def load_for_model(path: str | Path, config: KinRTConfig, prompt_format: str | None = None) -> PaliGemmaTokenizer:
-    """The tokenizer at `path` for a model with this config; refused when the embedding table cannot hold its ids."""
+def load_for_model(
+    path: str | Path, config: KinRTConfig, prompt_format: str | None = None, joints: int | None = None
+) -> PaliGemmaTokenizer:
+    """The tokenizer at `path` for a model with this config driving `joints` joints (default: config.action_dim);
+    refused when the embedding table cannot hold its ids or the prompt template does not fit."""
     fmt = prompt_format_for(config, prompt_format)
     try:
         tok = PaliGemmaTokenizer.load(path, fmt)
@@ -47,11 +50,12 @@ def load_for_model(path: str | Path, config: KinRTConfig, prompt_format: str | N
             "(config.vocab_size): it cannot embed the tokenizer's ids; export with the tokenizer the model was trained with"
         )
     # pi0.5 writes the state in digits: ~4 tokens per joint before any task text (openpi gives pi0.5 200 tokens)
-    template = tok.length("", config.prompt_state_tokens)
+    state_tokens = (config.action_dim if joints is None else joints) if config.state_mode == "tokens" else 0
+    template = tok.length("", state_tokens)
     if template > config.max_tokens:
         raise ExportError(
             f"the model takes {config.max_tokens} prompt tokens (config.max_tokens), but openpi's {tok.format} prompt with a "
-            f"{config.prompt_state_tokens}-joint state needs {template} before any task text; export a model with a larger max_tokens "
+            f"{state_tokens}-joint state needs {template} before any task text; export a model with a larger max_tokens "
             "(openpi's pi0.5 uses 200)"
         )
     return tok

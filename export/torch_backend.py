@@ -43,7 +43,7 @@ class TorchPolicy:
     ) -> PolicyOutput:
         cfg, model, clock = self.cfg, self.model, time.perf_counter
         t0 = clock()
-        state = transforms.check_state(state, cfg.action_dim)
+        state = transforms.check_state(state, self.transform.action_dim)  # the robot's joints
         feed = self.transform.prefix_inputs(images, prompt, state)
         obs = {k: torch.from_numpy(v)[None] for k, v in feed.items()}  # batch of one
         noise = np.random.default_rng(seed).standard_normal((cfg.horizon, cfg.action_dim)).astype(np.float32)

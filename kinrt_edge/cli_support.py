@@ -114,4 +114,5 @@ ClusterSource = Literal[SOURCES]
 StateModeName = Literal[tuple(m.value for m in StateMode)]
 PromptFormatName = Literal[PROMPT_FORMATS]  # openpi's prompt layouts (SentencePiece tokenizer)
 RouterType = Literal["linear", "mlp"]
+ActionModeName = Literal["delta", "absolute"]
 CanInterface = Literal[tuple(sorted(can.interfaces.VALID_INTERFACES))]  # python-can's, in this install

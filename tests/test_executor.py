@@ -169,7 +169,6 @@ def test_the_prompt_reaches_the_policy(demonstration, sim):
         (dict(joint_names=JOINT_NAMES[7:] + JOINT_NAMES[:7]), "different order"),
         (dict(joint_names=JOINT_NAMES[:7]), "7 joints, the robot has 14"),
         (dict(joint_names=JOINT_NAMES[:13] + ("right_wrist_extra",)), "does not have"),
-        (dict(action_dim=32), "action dimension is 32"),
         (dict(control_hz=50.0), "trained for 50 Hz"),
         (dict(horizon=20), "horizon of 20"),
         (dict(camera_names=("base_0_rgb", "top_rgb")), "cameras"),
@@ -178,6 +177,11 @@ def test_the_prompt_reaches_the_policy(demonstration, sim):
 def test_a_bundle_that_does_not_fit_is_refused(sim, change, message):
     with pytest.raises(RobotMismatchError, match=message):
         check_policy_fits(Manifest(**change), sim, 20.0, actions_per_chunk=25, lead_steps=2)
+
+
+def test_a_model_acting_in_more_dimensions_than_the_robot_has_joints_fits(sim):
+    """openpi pads actions to 32: the runtime drops the padding, so only the joint names must match the robot."""
+    check_policy_fits(Manifest(action_dim=32), sim, 20.0, actions_per_chunk=25, lead_steps=2)
 
 
 def test_lead_must_leave_room_in_the_chunk(sim):

@@ -135,3 +135,33 @@ def test_a_folder_without_params_is_refused_with_what_to_give(tmp_path):
     shutil.copytree(STEP / "assets", tmp_path / "assets")
     with pytest.raises(OpenpiImportError, match=r"no Orbax params tree .*give the checkpoint's <step> directory"):
         read_params(tmp_path)
+
+
+# --- KinRT's routed MoE (the public KinRT code, run the same way: tests/fixtures/openpi/kinrt_dummy/README.md) ---
+
+KINRT = Path(__file__).parent / "fixtures" / "openpi" / "kinrt_dummy"
+
+
+@pytest.fixture(scope="module")
+def kinrt():
+    params = read_params(KINRT / "checkpoint" / "100")
+    return params, load_policy(params, infer_config(params))
+
+
+def test_the_kinrt_tree_gives_four_experts_and_the_two_layer_router(kinrt):
+    c = kinrt[1].cfg
+    assert (c.num_experts, c.top_k, c.router_type, c.router_hidden, c.depth) == (4, 1, "mlp", 64, 2)
+
+
+def test_kinrt_routes_and_acts_as_the_public_code(kinrt):
+    inputs, want = dict(np.load(KINRT / "inputs.npz")), np.load(KINRT / "outputs.npz")
+    router = np.load(KINRT / "intermediates.npz")
+    obs = observation(inputs)
+    for steps in (1, 10):
+        got, (logits, probs, weights) = kinrt[1].sample_actions(obs, torch.from_numpy(inputs["noise"]), steps)
+        # the public code's choice, one per observation for every layer and step: [3, 0, 3, 2, 1], each expert used
+        np.testing.assert_array_equal(weights.argmax(-1).numpy(), router["router_top_index"])
+        np.testing.assert_allclose(probs.numpy(), router["router_probs"], atol=1e-5)
+        np.testing.assert_allclose(logits.numpy(), router["router_logits"], atol=1e-4, rtol=1e-4)
+        reference = want[f"actions_steps{steps}"]
+        assert np.abs(got.numpy() - reference).max() <= 1e-4 * np.abs(reference).max()

@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import random
 import re
 import shutil
 import subprocess
@@ -28,35 +27,6 @@ from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import Policy
 
 VOCAB = 400  # byte fallback takes 256 + 4 special pieces; the tiny preset's embedding table holds more than this
-
-
-@pytest.fixture(scope="session")
-def sp_model(tmp_path_factory):
-    """A small SentencePiece model trained on DIYRobot-like openpi prompts, set up like Gemma's (identity normalization,
-    no dummy prefix, digits split, byte fallback; ids 0 pad, 1 eos, 2 bos, 3 unk)."""
-    folder = tmp_path_factory.mktemp("sp")
-    rng = random.Random(0)
-    prompts = [*tasks.PROMPTS.values(), *tasks.DEMO_PROMPTS.values()]
-    lines = [f"Task: {p}, State: {' '.join(str(rng.randrange(256)) for _ in range(14))};" for _ in range(30) for p in prompts]
-    (folder / "corpus.txt").write_text("\n".join(lines + ["Action: "] * 10))
-    sentencepiece.SentencePieceTrainer.train(
-        input=str(folder / "corpus.txt"),
-        model_prefix=str(folder / "paligemma_tokenizer"),
-        vocab_size=VOCAB,
-        model_type="bpe",
-        byte_fallback=True,
-        split_digits=True,
-        pad_id=0,
-        eos_id=1,
-        bos_id=2,
-        unk_id=3,
-        normalization_rule_name="identity",
-        add_dummy_prefix=False,
-        remove_extra_whitespaces=False,
-        allow_whitespace_only_pieces=True,
-        minloglevel=2,
-    )
-    return folder / "paligemma_tokenizer.model"
 
 
 @pytest.fixture(scope="session")

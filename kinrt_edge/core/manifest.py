@@ -98,11 +98,17 @@ class Manifest:
     # -- what the runtime and the control loops read
     camera_names = property(lambda self: tuple(self.config.camera_names))
     horizon = property(lambda self: self.config.horizon)
-    action_dim = property(lambda self: self.config.action_dim)
+    action_dim = property(lambda self: self.config.action_dim)  # the model's (openpi pads to 32)
+    robot_dim = property(lambda self: len(self.joint_names))  # the robot's: state, stats and targets
     control_hz = property(lambda self: float(self.config.control_hz))
     image_size = property(lambda self: self.config.image_size)
     max_tokens = property(lambda self: self.config.max_tokens)
     num_experts = property(lambda self: len(self.experts))
+
+    @property
+    def prompt_state_tokens(self) -> int:
+        """State values written into the prompt: one per robot joint when the model reads the state from its prompt."""
+        return self.robot_dim if self.config.state_mode == "tokens" else 0
 
     @property
     def required_files(self) -> list[str]:
@@ -223,10 +229,11 @@ class Manifest:
         ]
         if not 1 <= self.steps <= 1000:
             problems.append(f"steps {self.steps} is outside [1, 1000]")
-        if len(self.joint_names) != cfg.action_dim or len(set(self.joint_names)) != len(self.joint_names):
-            problems.append(f"joint_names {list(self.joint_names)} are not {cfg.action_dim} distinct names (config.action_dim)")
-        if len(self.delta_mask) != cfg.action_dim:
-            problems.append(f"delta_mask has {len(self.delta_mask)} flags for action_dim {cfg.action_dim}")
+        # the robot's joints are the model's first action dimensions; the rest (openpi pads to 32) are padding
+        if not 1 <= len(self.joint_names) <= cfg.action_dim or len(set(self.joint_names)) != len(self.joint_names):
+            problems.append(f"joint_names {list(self.joint_names)} are not 1 to {cfg.action_dim} distinct names (config.action_dim)")
+        if len(self.delta_mask) != len(self.joint_names):
+            problems.append(f"delta_mask has {len(self.delta_mask)} flags for {len(self.joint_names)} joints")
         cameras = self.camera_names
         if not cameras or len(set(cameras)) != len(cameras) or not all(isinstance(c, str) and c for c in cameras):
             problems.append(f"config.camera_names {list(cameras)} are not distinct non-empty names")
@@ -245,11 +252,11 @@ class Manifest:
             problems.append(f"unknown quantization {self.quantization!r}")
         # a listed prompt the model cannot take would fail on the first chunk of that task's episode
         for task, prompt in (self.task_prompts or {}).items():
-            needs = self.tokenizer.length(prompt, cfg.prompt_state_tokens)
+            needs = self.tokenizer.length(prompt, self.prompt_state_tokens)
             if needs > cfg.max_tokens:
                 problems.append(f"task_prompts[{task!r}] needs {needs} tokens, more than config.max_tokens {cfg.max_tokens}")
         for what, stats in (("state", self.state_stats), ("actions", self.action_stats)):
-            problems += [f"norm_stats.{what}.{p}" for p in stats.problems(cfg.action_dim)]
+            problems += [f"norm_stats.{what}.{p}" for p in stats.problems(self.robot_dim)]
         if not problems:  # shapes follow from the config, so only a sane config is worth comparing against
             problems += self._io_problems()
         if problems:

@@ -178,7 +178,8 @@ class ObservationTransform:
     action_stats: NormStats
     norm_mode: NormMode
     state_mode: StateMode
-    delta_mask: tuple[bool, ...]
+    delta_mask: tuple[bool, ...]  # one flag per robot joint: the robot's action dimension
+    model_dim: int | None = None  # the model's action dimension (openpi pads to 32); None: the robot's
 
     def __post_init__(self):
         object.__setattr__(self, "norm_mode", NormMode.parse(self.norm_mode))
@@ -199,11 +200,22 @@ class ObservationTransform:
             norm_mode=config.norm_mode,
             state_mode=config.state_mode,
             delta_mask=tuple(bool(b) for b in delta_mask),
+            model_dim=config.action_dim,
         )
 
     @property
     def action_dim(self) -> int:
+        """The robot's action (and state) dimension; the model's may be larger (zero-padded, as openpi pads to 32)."""
         return len(self.delta_mask)
+
+    @property
+    def padded_dim(self) -> int:
+        return self.model_dim or self.action_dim
+
+    def pad(self, x: np.ndarray) -> np.ndarray:
+        """Zero-pad the last axis from the robot's dimension to the model's (openpi's PadStatesAndActions)."""
+        extra = self.padded_dim - x.shape[-1]
+        return x if extra <= 0 else np.concatenate([x, np.zeros((*x.shape[:-1], extra), x.dtype)], -1)
 
     def prompt_tokens(self, prompt: str, normalized_state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The prompt as tokens; the normalized state goes in as bin tokens when the model reads it that way."""
@@ -216,14 +228,15 @@ class ObservationTransform:
         normalized_state = self.state_stats.normalize(check_state(state, self.action_dim), self.norm_mode)
         tokens, token_mask = self.prompt_tokens(prompt, normalized_state)
         feed = {"images": image_tensor, "image_masks": image_masks, "tokens": tokens, "token_mask": token_mask}
-        if self.state_mode is StateMode.LINEAR:
-            feed["state"] = normalized_state
+        if self.state_mode is StateMode.LINEAR:  # one projected token of the padded state (the prompt holds the real one)
+            feed["state"] = self.pad(normalized_state)
         return feed
 
     def model_actions(self, chunks: np.ndarray, state: np.ndarray) -> np.ndarray:
         """Absolute target chunks (..., H, D) at states (..., D) -> normalized model actions (training targets)."""
-        return self.action_stats.normalize(relative_to_state(chunks, state, self.delta_mask), self.norm_mode)
+        return self.pad(self.action_stats.normalize(relative_to_state(chunks, state, self.delta_mask), self.norm_mode))
 
     def joint_targets(self, normalized: np.ndarray, state: np.ndarray) -> np.ndarray:
-        """Normalized (H, D) model output -> absolute joint targets."""
-        return absolute_from_state(self.action_stats.unnormalize(normalized, self.norm_mode), state, self.delta_mask)
+        """Normalized (H, model dim) output -> absolute joint targets (H, robot dim): the padding is dropped."""
+        robot = np.asarray(normalized)[..., : self.action_dim]
+        return absolute_from_state(self.action_stats.unnormalize(robot, self.norm_mode), state, self.delta_mask)

@@ -117,7 +117,7 @@ def check_prompt_fits(prompt: str, policy: Policy) -> None:
     # The policy's own template and state, at the longest state: a SentencePiece prompt writes the state in digits,
     # so its length depends on the state's value (the word tokenizer's does not).
     manifest = policy.manifest
-    if manifest.tokenizer.length(prompt, manifest.config.prompt_state_tokens) > manifest.max_tokens:
+    if manifest.tokenizer.length(prompt, manifest.prompt_state_tokens) > manifest.max_tokens:
         raise ConfigError(
             f"the prompt {repr(shorten(prompt))} ({len(prompt)} characters) does not fit the policy: it takes at most "
             f"{manifest.max_tokens} tokens with the template and state; shorten it"

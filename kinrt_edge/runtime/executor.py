@@ -99,11 +99,7 @@ def check_policy_fits(manifest, robot: Robot, control_hz: float, actions_per_chu
             f"the bundle's policy drives {what} (bundle: {list(names)}, robot: "
             f"{list(robot_names)}); export it for this robot's joint order (kinrt_edge/core/joints.py)"
         )
-    if manifest.action_dim != len(robot_names):
-        raise RobotMismatchError(
-            f"the bundle's action dimension is {manifest.action_dim} but the robot has "
-            f"{len(robot_names)} joints; re-export with action_dim={len(robot_names)}"
-        )
+    # (the model's own action_dim may be larger than the robot's joints: openpi pads to 32; the runtime drops it)
     if abs(float(manifest.control_hz) - control_hz) > 1e-6:
         raise RobotMismatchError(
             f"the policy was trained for {manifest.control_hz:g} Hz control but the loop "

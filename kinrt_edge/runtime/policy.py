@@ -177,7 +177,7 @@ class Policy:
         """One action chunk. ``seed`` fixes the flow-matching noise; ``expert`` overrides the router (evaluation)."""
         clock = time.perf_counter
         t0 = clock()
-        state = transforms.check_state(state, self.manifest.action_dim)
+        state = transforms.check_state(state, self.manifest.robot_dim)
         feed = self.prefix_inputs(images, prompt, state)
         noise = self.noise(seed)
         t1 = clock()

@@ -52,7 +52,7 @@ def task_prompts(manifest, options: SimRunOptions) -> dict[str, str]:
     for task, prompt in prompts.items():
         if not prompt.strip():
             raise ConfigError(f"the prompt is empty ({shorten(prompt)!r}); give the instruction as --prompt TEXT")
-        needs = manifest.tokenizer.length(prompt, manifest.config.prompt_state_tokens)
+        needs = manifest.tokenizer.length(prompt, manifest.prompt_state_tokens)
         if needs > manifest.max_tokens:
             raise ConfigError(
                 f"{task}: the prompt {shorten(prompt)!r} needs {needs} tokens with the template and state, the policy takes at most "
