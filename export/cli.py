@@ -185,6 +185,9 @@ def export_cmd(
         False, "--checkpoint-tokenizer", help="Keep the checkpoint's own tokenizer even when a tokenizer model sits next to it."
     ),
     asset_id: Optional[str] = typer.Option(None, help="openpi: the assets/<asset_id>/norm_stats.json to use (default: the only one)."),
+    vit_heads: Optional[int] = typer.Option(
+        None, min=1, help="openpi PyTorch / LeRobot: SigLIP's head count when it is not openpi's So400m/14 (16 heads)."
+    ),
     action_mode: ActionModeName = typer.Option(
         "delta",
         help="openpi: delta if the model was trained on arm joints relative to the state (KinRT's DIYRobot configs), else absolute.",
@@ -216,7 +219,7 @@ def export_cmd(
                 "(openpi's file, gs://big_vision/paligemma_tokenizer.model), or put it next to the checkpoint"
             )
         with console.status("reading the checkpoint"):
-            checkpoint = sources.load_source(source, asset_id=asset_id, action_mode=action_mode)
+            checkpoint = sources.load_source(source, asset_id=asset_id, action_mode=action_mode, vit_heads=vit_heads)
     output.parent.mkdir(parents=True, exist_ok=True)
     with console.status("exporting") as status, tempfile.TemporaryDirectory(dir=output.parent, prefix=f".{output.name}.fp32-") as tmp:
         fp32_dir = Path(tmp) / "fp32" if quantize else output
@@ -229,6 +232,7 @@ def export_cmd(
             progress=lambda msg: status.update(msg),
             tokenizer=tokenizer,
             prompt_format=prompt_format,
+            prompt_state_dim=None if isinstance(checkpoint, Path) else checkpoint.extra["source"].get("prompt_state_dim"),
         )
         if quantize:
             manifest = quantize_bundle(fp32_dir, output, force=force, progress=lambda msg: status.update(msg))

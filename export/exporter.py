@@ -68,6 +68,7 @@ def export_bundle(
     progress: Callable[[str], None] = lambda msg: None,
     tokenizer: str | Path | None = None,
     prompt_format: str | None = None,
+    prompt_state_dim: int | None = None,
 ) -> Manifest:
     """``tokenizer``: a SentencePiece `.model` file (PaliGemma's) the bundle carries and the runtime prompts with, in
     openpi's ``prompt_format`` (default: the one the model's state_mode takes); None keeps the checkpoint's tokenizer."""
@@ -89,7 +90,9 @@ def export_bundle(
     if steps < 1:
         raise ExportError(f"--steps must be >= 1, got {steps}")
     if tokenizer is not None:  # before the parity samples: they are tokenized through the bundle's own tokenizer
-        ckpt = replace(ckpt, tokenizer=tokenizer_file.load_for_model(tokenizer, cfg, prompt_format, len(ckpt.joint_names)))
+        ckpt = replace(
+            ckpt, tokenizer=tokenizer_file.load_for_model(tokenizer, cfg, prompt_format, len(ckpt.joint_names), prompt_state_dim)
+        )
     elif prompt_format is not None:
         raise ExportError("--prompt-format applies to a SentencePiece tokenizer; pass --tokenizer paligemma_tokenizer.model too")
 

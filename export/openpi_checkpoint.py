@@ -94,7 +94,9 @@ def merge_lora(leaves: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return merged
 
 
-def infer_config(params: dict[str, np.ndarray], *, horizon: int = 50, max_tokens: int = 200, control_hz: float = 20.0) -> KinRTConfig:
+def infer_config(
+    params: dict[str, np.ndarray], *, horizon: int = 50, max_tokens: int = 200, control_hz: float = 20.0, action_mode: str = "absolute"
+) -> KinRTConfig:
     """The model configuration the tree's shapes imply (what they cannot say: ``horizon``, ``max_tokens``, rate)."""
     need = lambda name: _leaf(params, name)  # noqa: E731
     if "state_proj/kernel" in params or "action_time_mlp_in/kernel" in params:
@@ -138,7 +140,7 @@ def infer_config(params: dict[str, np.ndarray], *, horizon: int = 50, max_tokens
         action_dim=need("action_in_proj/kernel").shape[0],
         state_mode="tokens",  # pi0.5: the discretized state is written into the prompt
         norm_mode="quantile",
-        action_mode="absolute",  # a delta mask is a data transform of the training config, not in the weights
+        action_mode=action_mode,  # a delta mask is a data transform of the training config, not in the weights
         control_hz=control_hz,
         **router,
     )
@@ -147,7 +149,12 @@ def infer_config(params: dict[str, np.ndarray], *, horizon: int = 50, max_tokens
 def load_policy(params: dict[str, np.ndarray], config: KinRTConfig) -> KinRTPolicy:
     """A KinRTPolicy holding the checkpoint's weights; refuses leaves it did not expect or did not find, and wrong shapes."""
     mapped, used = _state_dict(params, config)
-    unused = sorted(set(params) - used)
+    return policy_from(mapped, sorted(set(params) - used), config)
+
+
+def policy_from(mapped: dict[str, torch.Tensor], unused: list[str], config: KinRTConfig) -> KinRTPolicy:
+    """The model holding ``mapped``, if it is exactly the model's parameters in their shapes and nothing was left over
+    (``unused``: checkpoint names no parameter took); else one OpenpiImportError naming what does not fit."""
     if unused:
         raise OpenpiImportError(f"{len(unused)} checkpoint leaves are not mapped onto the model: {', '.join(unused[:12])}")
     model = KinRTPolicy(config)
@@ -157,7 +164,7 @@ def load_policy(params: dict[str, np.ndarray], config: KinRTConfig) -> KinRTPoli
         raise OpenpiImportError(f"{len(missing)} model parameters have no checkpoint leaf: {', '.join(missing[:12])}")
     wrong = [f"{k} {tuple(v.shape)} (model {tuple(expected[k].shape)})" for k, v in mapped.items() if v.shape != expected[k].shape]
     if wrong:
-        raise OpenpiImportError(f"shapes differ from the config inferred from the tree: {'; '.join(wrong[:8])}")
+        raise OpenpiImportError(f"shapes differ from the config inferred from the checkpoint: {'; '.join(wrong[:8])}")
     model.load_state_dict(mapped, strict=True)
     return model.eval()
 

@@ -3,15 +3,15 @@
     source = detect(path)                 # which kind of checkpoint, or one error saying what was found instead
     ckpt = load_source(source, ...)       # a Checkpoint: torch model, norm stats, joints, delta mask, tokenizer
 
-Recognized today: this repository's ``ckpt.pt`` and an openpi / KinRT JAX checkpoint (an Orbax
-``<step>`` directory: ``params/`` plus ``assets/<asset_id>/norm_stats.json``). An openpi PyTorch
-``model.safetensors`` and a LeRobot ``pretrained_model`` folder are recognized and refused by name
-until their importers exist, so nobody mistakes them for a broken file.
+Recognized: this repository's ``ckpt.pt``; an openpi / KinRT JAX checkpoint (an Orbax ``<step>`` directory:
+``params/`` plus ``assets/<asset_id>/norm_stats.json``); an openpi PyTorch checkpoint (``model.safetensors``, from
+openpi's converter, with ``config.json`` and ``assets/`` beside it); a LeRobot pi0.5 ``pretrained_model`` folder
+(``config.json`` of ``type`` pi05, ``model.safetensors``, the normalizer's statistics in ``policy_preprocessor.json``).
 """
 
 from __future__ import annotations
 
-import dataclasses
+import json
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -46,10 +46,9 @@ def detect(path: str | Path) -> Source:
         raise ExportError(f"{path} does not exist; give a ckpt.pt, an openpi checkpoint's <step> directory or a model folder")
     if is_openpi_checkpoint(path):
         return Source(SourceKind.OPENPI_JAX, path)
-    if (path / "config.json").is_file() and (path / "model.safetensors").is_file():
-        return Source(SourceKind.LEROBOT, path)
     if (path / "model.safetensors").is_file():
-        return Source(SourceKind.OPENPI_PYTORCH, path / "model.safetensors")
+        lerobot = (path / "policy_preprocessor.json").is_file() or _config_type(path) in ("pi05", "pi0")
+        return Source(SourceKind.LEROBOT if lerobot else SourceKind.OPENPI_PYTORCH, path / "model.safetensors")
     steps = sorted((p for p in path.iterdir() if p.is_dir() and p.name.isdigit() and is_openpi_checkpoint(p)), key=lambda p: int(p.name))
     hint = f"; its newest step is {steps[-1]}: export that" if steps else ""
     raise ExportError(
@@ -58,36 +57,61 @@ def detect(path: str | Path) -> Source:
     )
 
 
+def _config_type(folder: Path) -> str | None:
+    try:
+        return json.loads((folder / "config.json").read_text()).get("type")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def load_source(
-    source: Source, *, asset_id: str | None = None, action_mode: str = "delta", horizon: int = 50, max_tokens: int = 200
+    source: Source,
+    *,
+    asset_id: str | None = None,
+    action_mode: str = "delta",
+    horizon: int = 50,
+    max_tokens: int | None = None,
+    vit_heads: int | None = None,
 ) -> Checkpoint:
-    """The source as a Checkpoint; ``action_mode``, ``horizon`` and ``max_tokens`` only for sources whose weights
-    cannot say them (openpi: the delta mask is a data transform of the training config; KinRT's DIYRobot configs use it)."""
+    """The source as a Checkpoint. What the weights cannot say: ``action_mode`` (openpi's delta mask is a data transform
+    of the training config; KinRT's DIYRobot configs use it), ``horizon`` and ``max_tokens`` for an Orbax tree (openpi's
+    pi0.5: 50, 200; a safetensors folder's config.json says them), ``vit_heads`` for a SigLIP other than So400m/14."""
     if source.kind is SourceKind.KINRT_EDGE:
         return load_checkpoint(source.path)
-    if source.kind is SourceKind.OPENPI_JAX:
-        return _openpi_jax(source.path, asset_id, action_mode, horizon, max_tokens)
-    raise ExportError(f"{source.path}: a {source.kind.value}; importing this kind is not supported yet (openpi JAX and ckpt.pt are)")
-
-
-def _openpi_jax(path: Path, asset_id: str | None, action_mode: str, horizon: int, max_tokens: int) -> Checkpoint:
-    from export.openpi_checkpoint import infer_config, load_policy, read_norm_stats, read_params
-
     if action_mode not in ("delta", "absolute"):
         raise ExportError(f"--action-mode must be delta or absolute, got {action_mode!r}")
-    params = read_params(path)
-    config = dataclasses.replace(infer_config(params, horizon=horizon, max_tokens=max_tokens), action_mode=action_mode)
-    asset, state_stats, action_stats = read_norm_stats(path, asset_id)
+    if source.kind is SourceKind.OPENPI_JAX:
+        from export import openpi_checkpoint as jax_tree
+
+        params = jax_tree.read_params(source.path)
+        config = jax_tree.infer_config(params, horizon=horizon, max_tokens=max_tokens or 200, action_mode=action_mode)
+        model = jax_tree.load_policy(params, config)
+        asset, state_stats, action_stats = jax_tree.read_norm_stats(source.path, asset_id)
+    else:
+        from export import safetensors_checkpoint as torch_file
+
+        tensors, layout = torch_file.read_safetensors(source.path)
+        config = torch_file.infer_config(tensors, layout, max_tokens=max_tokens, vit_heads=vit_heads, action_mode=action_mode)
+        model = torch_file.load_policy(tensors, config)
+        asset, state_stats, action_stats = torch_file.read_norm_stats(layout, asset_id)
+        if layout.kind == "LeRobot":  # LeRobot pads the state to max_state_dim before writing it into the prompt
+            ckpt = _checkpoint(source, model, asset, state_stats, action_stats, action_mode)
+            ckpt.extra["source"]["prompt_state_dim"] = int(layout.config.get("max_state_dim", config.action_dim))
+            return ckpt
+    return _checkpoint(source, model, asset, state_stats, action_stats, action_mode)
+
+
+def _checkpoint(source: Source, model, asset: str, state_stats, action_stats, action_mode: str) -> Checkpoint:
+    """An imported model with its statistics, for this runtime's 14 joints (the model's own action_dim may be padded)."""
+    path = source.path
     dims = state_stats.q01.shape[0]
     if dims != len(joints.JOINT_NAMES) or action_stats.q01.shape[0] != dims:
         raise ExportError(
-            f"{path}/assets/{asset}/norm_stats.json covers {dims} state and {action_stats.q01.shape[0]} action dimensions; "
+            f"{path}: the norm stats ({asset}) cover {dims} state and {action_stats.q01.shape[0]} action dimensions; "
             f"this runtime drives the DIYRobot's {len(joints.JOINT_NAMES)} joints ({', '.join(joints.JOINT_NAMES)})"
         )
-    if dims > config.action_dim:
-        raise ExportError(f"the norm stats cover {dims} dimensions but the model acts in {config.action_dim}")
+    if dims > model.cfg.action_dim:
+        raise ExportError(f"the norm stats cover {dims} dimensions but the model acts in {model.cfg.action_dim}")
     delta_mask = joints.DELTA_MASK if action_mode == "delta" else (False,) * dims
-    extra = {"source": {"kind": SourceKind.OPENPI_JAX.value, "path": str(path), "asset_id": asset, "action_mode": action_mode}}
-    return Checkpoint(
-        model=load_policy(params, config), state_stats=state_stats, action_stats=action_stats, delta_mask=delta_mask, extra=extra
-    )
+    extra = {"source": {"kind": source.kind.value, "path": str(path), "asset_id": asset, "action_mode": action_mode}}
+    return Checkpoint(model=model, state_stats=state_stats, action_stats=action_stats, delta_mask=delta_mask, extra=extra)

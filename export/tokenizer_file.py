@@ -35,13 +35,13 @@ def prompt_format_for(config: KinRTConfig, requested: str | None) -> str:
 
 
 def load_for_model(
-    path: str | Path, config: KinRTConfig, prompt_format: str | None = None, joints: int | None = None
+    path: str | Path, config: KinRTConfig, prompt_format: str | None = None, joints: int | None = None, state_dim: int | None = None
 ) -> PaliGemmaTokenizer:
     """The tokenizer at `path` for a model with this config driving `joints` joints (default: config.action_dim);
     refused when the embedding table cannot hold its ids or the prompt template does not fit."""
     fmt = prompt_format_for(config, prompt_format)
     try:
-        tok = PaliGemmaTokenizer.load(path, fmt)
+        tok = PaliGemmaTokenizer.load(path, fmt, state_dim=state_dim)  # state_dim: LeRobot's padded prompt state
     except KinRTError as err:
         raise ExportError(f"--tokenizer: {err}") from None
     if tok.vocab_size > config.vocab_size:
@@ -50,7 +50,7 @@ def load_for_model(
             "(config.vocab_size): it cannot embed the tokenizer's ids; export with the tokenizer the model was trained with"
         )
     # pi0.5 writes the state in digits: ~4 tokens per joint before any task text (openpi gives pi0.5 200 tokens)
-    state_tokens = (config.action_dim if joints is None else joints) if config.state_mode == "tokens" else 0
+    state_tokens = max(config.action_dim if joints is None else joints, state_dim or 0) if config.state_mode == "tokens" else 0
     template = tok.length("", state_tokens)
     if template > config.max_tokens:
         raise ExportError(

@@ -110,4 +110,4 @@ def test_stats_for_another_robot_are_refused(tmp_path, sp_model):
             part[key] = part[key][:7]  # a one-arm robot
     stats_file.write_text(json.dumps(stats))
     result = CliRunner().invoke(app, ["export", str(step), "-o", str(tmp_path / "b"), "--tokenizer", str(sp_model)])
-    assert result.exit_code != 0 and "covers 7 state and 7 action dimensions" in result.output
+    assert result.exit_code != 0 and "cover 7 state and 7 action dimensions" in result.output

@@ -22,12 +22,12 @@ import numpy as np
 import sentencepiece
 
 from kinrt_edge.core.errors import BundleError, ObservationError
-from kinrt_edge.core.text import shorten
+from kinrt_edge.core.tokenizer import padded
 
 TYPE = "sentencepiece"
 FORMATS = ("pi05", "pi0")
 BUNDLE_FILE = "paligemma_tokenizer.model"  # its name inside a bundle (openpi's name), whatever the source file was called
-PAD = 0  # openpi pads tokens with False, i.e. id 0, under a False mask
+
 _BIN_EDGES = np.linspace(-1.0, 1.0, 256 + 1)[:-1]
 
 
@@ -47,9 +47,14 @@ class PaliGemmaTokenizer:
     format: str  # "pi05" | "pi0"
     sha256: str  # of the model file
     processor: sentencepiece.SentencePieceProcessor = field(compare=False, repr=False)
+    # pi05: the state is zero-padded to this many values before it is written (LeRobot pads to max_state_dim, 32;
+    # openpi writes the robot's own); None: as given
+    state_dim: int | None = None
 
     @classmethod
-    def load(cls, path: str | Path, format: str, sha256: str | None = None, file: str = BUNDLE_FILE) -> PaliGemmaTokenizer:
+    def load(
+        cls, path: str | Path, format: str, sha256: str | None = None, file: str = BUNDLE_FILE, state_dim: int | None = None
+    ) -> PaliGemmaTokenizer:
         """Read a SentencePiece `.model` file. The bytes are hashed and parsed from the same read, so the model used is
         the one whose sha256 was checked (``sha256``: the expected one, e.g. the manifest's)."""
         path = Path(path)
@@ -70,7 +75,9 @@ class PaliGemmaTokenizer:
             ) from None
         if processor.bos_id() < 0:  # openpi's prompts start with BOS; a model without one would silently drop it
             raise BundleError(f"{path}: this SentencePiece model has no BOS piece; openpi's prompts need one (paligemma_tokenizer.model)")
-        return cls(file=file, format=format, sha256=digest, processor=processor)
+        if state_dim is not None and (isinstance(state_dim, bool) or not isinstance(state_dim, int) or not 1 <= state_dim <= 256):
+            raise BundleError(f"tokenizer state_dim {state_dim!r} is not a count of state values (1 to 256); re-export the bundle")
+        return cls(file=file, format=format, sha256=digest, processor=processor, state_dim=state_dim)
 
     @classmethod
     def from_spec(cls, spec: dict, root: Path | None) -> PaliGemmaTokenizer:
@@ -85,7 +92,7 @@ class PaliGemmaTokenizer:
         name = str(spec["file"])
         if not name or "/" in name or "\\" in name or name in (".", ".."):
             raise BundleError(f"tokenizer file {name!r} is not a plain file name inside the bundle; re-export the bundle")
-        tok = cls.load(root / name, spec["format"], sha256=str(spec["sha256"]), file=name)
+        tok = cls.load(root / name, spec["format"], sha256=str(spec["sha256"]), file=name, state_dim=spec.get("state_dim"))
         if tok.vocab_size != spec["vocab_size"]:
             raise BundleError(f"{root / name} has {tok.vocab_size} pieces, the manifest says {spec['vocab_size']!r}; re-export the bundle")
         return tok
@@ -100,7 +107,8 @@ class PaliGemmaTokenizer:
         return self.format == "pi05"
 
     def spec(self) -> dict:
-        return {"type": TYPE, "file": self.file, "format": self.format, "vocab_size": self.vocab_size, "sha256": self.sha256}
+        spec = {"type": TYPE, "file": self.file, "format": self.format, "vocab_size": self.vocab_size, "sha256": self.sha256}
+        return spec if self.state_dim is None else {**spec, "state_dim": self.state_dim}
 
     def _ids(self, task: str, bins: list[str] | None) -> list[int]:
         text = clean(task)
@@ -120,6 +128,7 @@ class PaliGemmaTokenizer:
         """How many tokens `tokenize` needs for this prompt with ``state_tokens`` state values, at the longest state."""
         if self.format == "pi0" or not state_tokens:
             return len(self._ids(task, []))
+        state_tokens = max(state_tokens, self.state_dim or 0)
         inner, last = self._longest_bins
         return len(self._ids(task, [inner] * (state_tokens - 1) + [last]))
 
@@ -130,17 +139,9 @@ class PaliGemmaTokenizer:
                 f"the {self.format} prompt format {'needs' if self.state_in_prompt else 'takes no'} state in the prompt; "
                 "export with --prompt-format pi05 for a `tokens` state model, pi0 for a `linear` one"
             )
+        if normalized_state is not None and self.state_dim is not None and len(normalized_state) < self.state_dim:
+            normalized_state = np.concatenate([normalized_state, np.zeros(self.state_dim - len(normalized_state), np.float32)])
         bins = None if normalized_state is None else [str(b) for b in state_bins(normalized_state)]
-        ids = self._ids(task, bins)
         # openpi truncates a long prompt with a warning, which would cut the state and "Action: " off and let the
         # robot act on a garbled observation: refused instead, like the word tokenizer (the robot checks first).
-        if len(ids) > max_tokens:
-            raise ObservationError(
-                f"prompt {shorten(task)!r} needs {len(ids)} tokens but the model takes at most {max_tokens}; "
-                "shorten the prompt or export a model with a larger max_tokens"
-            )
-        tokens = np.full(max_tokens, PAD, dtype=np.int64)
-        tokens[: len(ids)] = ids
-        mask = np.zeros(max_tokens, dtype=bool)
-        mask[: len(ids)] = True
-        return tokens, mask
+        return padded(self._ids(task, bins), max_tokens, task)

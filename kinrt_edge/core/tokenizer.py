@@ -97,17 +97,22 @@ class Tokenizer:
     def tokenize(self, task: str, max_tokens: int, normalized_state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Encode a prompt -> (tokens (max_tokens,) int64, mask (max_tokens,) bool); padding at the end."""
         state_ids = None if normalized_state is None else (STATE_OFFSET + discretize_state(normalized_state)).tolist()
-        ids = self._ids(task, state_ids)
-        if len(ids) > max_tokens:
-            raise ObservationError(
-                f"prompt {shorten(task)!r} needs {len(ids)} tokens but the model takes at most {max_tokens}; "
-                "shorten the prompt or train/export with a larger max_tokens"
-            )
-        tokens = np.full(max_tokens, PAD, dtype=np.int64)
-        tokens[: len(ids)] = ids
-        mask = np.zeros(max_tokens, dtype=bool)
-        mask[: len(ids)] = True
-        return tokens, mask
+        return padded(self._ids(task, state_ids), max_tokens, task)
+
+
+def padded(ids: list[int], max_tokens: int, task: str) -> tuple[np.ndarray, np.ndarray]:
+    """Token ids -> (tokens (max_tokens,) int64, mask (max_tokens,) bool), padded with id 0 (PAD) at the end; a prompt
+    longer than the model takes is refused, never truncated (that would cut the state and "action:" off)."""
+    if len(ids) > max_tokens:
+        raise ObservationError(
+            f"prompt {shorten(task)!r} needs {len(ids)} tokens but the model takes at most {max_tokens}; "
+            "shorten the prompt or train/export with a larger max_tokens"
+        )
+    tokens = np.full(max_tokens, PAD, dtype=np.int64)
+    tokens[: len(ids)] = ids
+    mask = np.zeros(max_tokens, dtype=bool)
+    mask[: len(ids)] = True
+    return tokens, mask
 
 
 DEFAULT = Tokenizer()
