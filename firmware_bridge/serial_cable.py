@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import select
 import threading
+import time
 import tty
 
 
@@ -54,7 +55,8 @@ class SerialCable:
             for fd in select.select([a, b], [], [], 0.01)[0]:
                 try:
                     data = os.read(fd, 4096)
-                except OSError:  # a side with no opener yet reads EIO; nothing to carry
+                except OSError:  # a side with no opener yet reads EIO (and stays readable): nothing to carry, do not spin
+                    time.sleep(0.001)
                     continue
                 try:
                     written = os.write(other[fd], data)
