@@ -220,6 +220,7 @@ def export_cmd(
             )
         with console.status("reading the checkpoint"):
             checkpoint = sources.load_source(source, asset_id=asset_id, action_mode=action_mode, vit_heads=vit_heads)
+        console.print(sources.describe(checkpoint.config))
     output.parent.mkdir(parents=True, exist_ok=True)
     with console.status("exporting") as status, tempfile.TemporaryDirectory(dir=output.parent, prefix=f".{output.name}.fp32-") as tmp:
         fp32_dir = Path(tmp) / "fp32" if quantize else output

@@ -18,7 +18,6 @@ Reading Orbax needs JAX (``pip install 'kinrt-edge[jax]'``); nothing here is imp
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import re
 from pathlib import Path
@@ -280,14 +279,3 @@ def _geglu(put, key: str, gating: np.ndarray, linear: np.ndarray) -> None:
     put(f"{key}.gate.weight", gating[0].T)
     put(f"{key}.up.weight", gating[1].T)
     put(f"{key}.down.weight", linear.T)
-
-
-def describe(config: KinRTConfig) -> str:
-    """One line naming what was found, for the CLI."""
-    kind = f"KinRT MoE ({config.num_experts} experts, top-{config.top_k}, two-layer router)" if config.num_experts else "dense pi0.5"
-    c = dataclasses.asdict(config)
-    return (
-        f"openpi JAX checkpoint, {kind}: SigLIP {c['vit_width']}x{c['vit_depth']} patch {c['patch_size']} at {c['image_size']} px, "
-        f"prefix {c['width']}x{c['depth']}, expert {c['expert_width']}, {c['num_heads']} heads / {c['num_kv_heads']} KV / "
-        f"head_dim {c['head_dim']}, vocab {c['vocab_size']}, action_dim {c['action_dim']}"
-    )

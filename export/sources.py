@@ -115,3 +115,14 @@ def _checkpoint(source: Source, model, asset: str, state_stats, action_stats, ac
     delta_mask = joints.DELTA_MASK if action_mode == "delta" else (False,) * dims
     extra = {"source": {"kind": source.kind.value, "path": str(path), "asset_id": asset, "action_mode": action_mode}}
     return Checkpoint(model=model, state_stats=state_stats, action_stats=action_stats, delta_mask=delta_mask, extra=extra)
+
+
+def describe(config) -> str:
+    """What an imported model is, in one line, for the CLI."""
+    c = config
+    kind = f"KinRT MoE ({c.num_experts} experts, top-{c.top_k}, {c.router_type} router)" if c.num_experts else "dense pi0.5"
+    return (
+        f"{kind}: SigLIP {c.vit_width} wide x {c.vit_depth} (patch {c.patch_size}, {c.image_size} px), prefix {c.width} x {c.depth}, "
+        f"expert {c.expert_width}, {c.num_heads} heads / {c.num_kv_heads} KV / head_dim {c.head_dim}, vocabulary {c.vocab_size}, "
+        f"{c.action_dim} action dims, {c.max_tokens} prompt tokens"
+    )

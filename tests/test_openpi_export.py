@@ -35,6 +35,7 @@ def openpi_bundle(tmp_path_factory, sp_model):
 def test_the_source_kind_is_recognized_and_said(openpi_bundle, tmp_path):
     _, output = openpi_bundle
     assert "openpi / KinRT JAX checkpoint (Orbax params)" in output
+    assert "dense pi0.5: SigLIP 32 wide x 2 (patch 14, 224 px), prefix 64 x 4" in output  # what was found, in one line
     assert detect(STEP).kind is SourceKind.OPENPI_JAX
     (tmp_path / "model.safetensors").write_bytes(b"")
     assert detect(tmp_path / "model.safetensors").kind is SourceKind.OPENPI_PYTORCH
