@@ -40,21 +40,27 @@ def detect(path: str | Path) -> Source:
     path = Path(path)
     if path.is_file():
         if path.name.endswith(".safetensors"):
-            return Source(SourceKind.OPENPI_PYTORCH, path)
+            return _safetensors(path)
         return Source(SourceKind.KINRT_EDGE, path)  # load_checkpoint says what is wrong with any other file
     if not path.exists():
         raise ExportError(f"{path} does not exist; give a ckpt.pt, an openpi checkpoint's <step> directory or a model folder")
     if is_openpi_checkpoint(path):
         return Source(SourceKind.OPENPI_JAX, path)
     if (path / "model.safetensors").is_file():
-        lerobot = (path / "policy_preprocessor.json").is_file() or _config_type(path) in ("pi05", "pi0")
-        return Source(SourceKind.LEROBOT if lerobot else SourceKind.OPENPI_PYTORCH, path / "model.safetensors")
+        return _safetensors(path / "model.safetensors")
     steps = sorted((p for p in path.iterdir() if p.is_dir() and p.name.isdigit() and is_openpi_checkpoint(p)), key=lambda p: int(p.name))
     hint = f"; its newest step is {steps[-1]}: export that" if steps else ""
     raise ExportError(
         f"{path} is not a checkpoint this export reads (no params/ tree, model.safetensors or config.json){hint}. "
         "Give a ckpt.pt, an openpi/KinRT <step> directory, or an openpi PyTorch / LeRobot model folder"
     )
+
+
+def _safetensors(weights: Path) -> Source:
+    """LeRobot's folder has its processor pipelines and a config.json with the policy type; openpi's converter writes neither."""
+    folder = weights.parent
+    lerobot = (folder / "policy_preprocessor.json").is_file() or _config_type(folder) in ("pi05", "pi0")
+    return Source(SourceKind.LEROBOT if lerobot else SourceKind.OPENPI_PYTORCH, weights)
 
 
 def _config_type(folder: Path) -> str | None:

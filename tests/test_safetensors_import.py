@@ -77,6 +77,7 @@ def test_sources_are_recognized():
     assert detect(SOURCES["openpi PyTorch"]).kind is SourceKind.OPENPI_PYTORCH
     assert detect(SOURCES["openpi PyTorch"] / "model.safetensors").kind is SourceKind.OPENPI_PYTORCH
     assert detect(SOURCES["LeRobot"]).kind is SourceKind.LEROBOT
+    assert detect(SOURCES["LeRobot"] / "model.safetensors").kind is SourceKind.LEROBOT
 
 
 def test_a_variant_that_does_not_fit_the_weights_is_refused(tmp_path):
