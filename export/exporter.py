@@ -89,6 +89,7 @@ def export_bundle(
         )
     if steps < 1:
         raise ExportError(f"--steps must be >= 1, got {steps}")
+
     if tokenizer is not None:  # before the parity samples: they are tokenized through the bundle's own tokenizer
         ckpt = replace(
             ckpt, tokenizer=tokenizer_file.load_for_model(tokenizer, cfg, prompt_format, len(ckpt.joint_names), prompt_state_dim)

@@ -3,6 +3,7 @@
 PrefixGraph:  images, image_masks, tokens, token_mask[, state] ->
               prefix_k, prefix_v (L, Hkv, P, hd), prefix_mask (P,), router_probs (N,), expert () int64
 ExpertGraph:  noise (H, D), prefix_k, prefix_v, prefix_mask -> actions (H, D) normalized
+              (pi0: the state token's K/V are the cache's last entry, made by the prefix graph)
               [, trajectory (T+1, H, D) when built for tests]
 
 In an expert graph the shared FFN and expert k are one GeGLU of twice the width: gate and
@@ -70,9 +71,10 @@ class ExpertGraph(nn.Module):
         self.ffns = nn.ModuleList(layer.ffn.shared if dense else FoldedFFN(layer.ffn, expert) for layer in policy.expert_layers)
         with torch.no_grad():
             t = torch.tensor([1.0 - i / steps for i in range(steps)])
-            layer_mods, final_mods = policy.modulations(t)  # (T, L, 2, 3, W), (T, 3, W)
-        self.register_buffer("layer_mods", layer_mods)
-        self.register_buffer("final_mods", final_mods)
+            mods = policy.modulations(t)  # pi0.5: (T, L, 2, 3, W), (T, 3, W); pi0: the time embedding (T, W)
+        self.pi0 = policy.pi0
+        self.register_buffer("layer_mods", mods if self.pi0 else mods[0])
+        self.register_buffer("final_mods", mods if self.pi0 else mods[1])
 
     def forward(self, noise, prefix_k, prefix_v, prefix_mask):
         # noise (H, D); prefix_k/v (L, Hkv, P, hd); prefix_mask (P,)
@@ -80,7 +82,7 @@ class ExpertGraph(nn.Module):
         positions, allowed = self.policy.suffix_geometry(prefix_mask[None])
         x, dt, xs = noise[None], -1.0 / self.steps, [noise]
         for i in range(self.steps):  # unrolled: fixed T
-            mods = (self.layer_mods[i : i + 1], self.final_mods[i : i + 1])
+            mods = self.layer_mods[i : i + 1] if self.pi0 else (self.layer_mods[i : i + 1], self.final_mods[i : i + 1])
             x = x + dt * self.policy.velocity(x, k, v, positions, allowed, mods, list(self.ffns))
             xs.append(x[0])
         return (x[0], torch.stack(xs)) if self.trajectory else x[0]

@@ -205,20 +205,33 @@ class ExpertLayer(nn.Module):
 
     def __init__(self, cfg: KinRTConfig):
         super().__init__()
-        self.input_norm = AdaRMSNorm(cfg.expert_width, cfg.expert_width)
+        # pi0.5: adaRMS on the time condition; pi0: plain RMSNorm (time enters through action_time_mlp instead)
+        norm = (
+            (lambda: AdaRMSNorm(cfg.expert_width, cfg.expert_width)) if cfg.architecture == "pi05" else (lambda: RMSNorm(cfg.expert_width))
+        )
+        self.input_norm = norm()
         self.attn = Attention(cfg.expert_width, cfg)
-        self.post_attn_norm = AdaRMSNorm(cfg.expert_width, cfg.expert_width)
+        self.post_attn_norm = norm()
         self.ffn = MoEFFN(cfg.expert_width, cfg.expert_mlp_dim, cfg.num_experts)
 
     def modulation(self, cond: torch.Tensor) -> torch.Tensor:
         return torch.stack([self.input_norm.modulation(cond), self.post_attn_norm.modulation(cond)], 1)  # (B, 2, 3, W)
 
     def forward(self, x, positions, prefix_k, prefix_v, allowed, mod, ffn):
-        # mod (B, 2, 3, W): [attention, ffn] x [scale, shift, gate]; ffn: callable on (B, H, W)
+        # mod (B, 2, 3, W): [attention, ffn] x [scale, shift, gate], or None (pi0: no modulation, gates 1); ffn on (B, S, W)
+        if mod is None:
+            return self.forward_kv(x, positions, prefix_k, prefix_v, allowed, ffn)[0]
         q, k, v = self.attn.qkv(self.input_norm(x, mod[:, 0]), positions)
         k, v = torch.cat([prefix_k, k], 2), torch.cat([prefix_v, v], 2)  # (B, Hkv, P + H, hd)
         x = x + self.attn.o(attend(q, k, v, allowed)) * mod[:, None, 0, 2]
         return x + ffn(self.post_attn_norm(x, mod[:, 1])) * mod[:, None, 1, 2]
+
+    def forward_kv(self, x, positions, prefix_k, prefix_v, allowed, ffn):
+        """pi0's unmodulated layer; also returns the layer's own K/V (B, Hkv, S, hd), which the state token leaves."""
+        q, k, v = self.attn.qkv(self.input_norm(x), positions)
+        keys, values = torch.cat([prefix_k, k], 2), torch.cat([prefix_v, v], 2)
+        x = x + self.attn.o(attend(q, keys, values, allowed))
+        return x + ffn(self.post_attn_norm(x)), k, v
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int, min_period: float, max_period: float) -> torch.Tensor:
@@ -250,17 +263,22 @@ class KinRTPolicy(nn.Module):
         self.vision = VisionTower(cfg)
         self.projector = nn.Linear(cfg.vit_width, cfg.width)
         self.embed = nn.Embedding(cfg.vocab_size, cfg.width)
-        if cfg.state_mode == "linear":
-            self.state_proj = nn.Linear(cfg.action_dim, cfg.width)
+        self.pi0 = cfg.architecture == "pi0"
+        if cfg.state_mode == "linear":  # one state token: in the prefix (pi0.5 here) or first in the suffix (pi0)
+            self.state_proj = nn.Linear(cfg.action_dim, cfg.expert_width if self.pi0 else cfg.width)
         self.prefix_layers = nn.ModuleList(PrefixLayer(cfg) for _ in range(cfg.depth))
         self.prefix_norm = RMSNorm(cfg.width)
         self.router = Router(cfg) if cfg.num_experts > 0 else None
         self.expert_layers = nn.ModuleList(ExpertLayer(cfg) for _ in range(cfg.depth))
-        self.expert_norm = AdaRMSNorm(cfg.expert_width, cfg.expert_width)
+        self.expert_norm = RMSNorm(cfg.expert_width) if self.pi0 else AdaRMSNorm(cfg.expert_width, cfg.expert_width)
         self.action_in_proj = nn.Linear(cfg.action_dim, cfg.expert_width)
         self.action_out_proj = nn.Linear(cfg.expert_width, cfg.action_dim)
-        self.time_mlp_in = nn.Linear(cfg.expert_width, cfg.expert_width)
-        self.time_mlp_out = nn.Linear(cfg.expert_width, cfg.expert_width)
+        if self.pi0:  # pi0 mixes each action token with the time embedding; pi0.5 turns time into adaRMS modulations
+            self.action_time_mlp_in = nn.Linear(2 * cfg.expert_width, cfg.expert_width)
+            self.action_time_mlp_out = nn.Linear(cfg.expert_width, cfg.expert_width)
+        else:
+            self.time_mlp_in = nn.Linear(cfg.expert_width, cfg.expert_width)
+            self.time_mlp_out = nn.Linear(cfg.expert_width, cfg.expert_width)
 
     # ---------------------------------------------------------------- prefix
     def embed_prefix(self, images, image_masks, tokens, token_mask, state=None):
@@ -270,7 +288,7 @@ class KinRTPolicy(nn.Module):
         T = img.shape[1]
         parts = [img.reshape(B, C * T, -1), self.embed(tokens) * math.sqrt(self.cfg.width)]
         masks = [image_masks[:, :, None].expand(B, C, T).reshape(B, C * T), token_mask]
-        if self.cfg.state_mode == "linear":
+        if self.cfg.prefix_state_token:
             parts.append(self.state_proj(state)[:, None])
             masks.append(torch.ones(B, 1, dtype=torch.bool, device=images.device))
         return torch.cat(parts, 1), torch.cat(masks, 1)
@@ -310,20 +328,44 @@ class KinRTPolicy(nn.Module):
         return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(emb))))  # (B, W)
 
     def modulations(self, t: torch.Tensor):
-        """All time-dependent constants of one step: per-layer (B, L, 2, 3, W) and final (B, 3, W)."""
+        """All time-dependent constants of one step: per-layer (B, L, 2, 3, W) and final (B, 3, W);
+        pi0: the time embedding (B, W) that action_time_mlp mixes into every action token."""
+        if self.pi0:
+            c = self.cfg
+            return sinusoidal_embedding(t, c.expert_width, c.time_min_period, c.time_max_period)
         cond = self.time_condition(t)
         return torch.stack([layer.modulation(cond) for layer in self.expert_layers], 1), self.expert_norm.modulation(cond)
 
     def suffix_geometry(self, prefix_mask):
-        """Suffix positions continue after the valid prefix; actions see the valid prefix and the whole chunk."""
+        """Suffix positions continue after the valid prefix; actions see the valid prefix and the whole chunk.
+        (pi0's state token is already the cache's last entry: see `state_cache`.)"""
         B, P = prefix_mask.shape
         H = self.cfg.horizon
         positions = prefix_mask.long().sum(1, keepdim=True) + torch.arange(H, device=prefix_mask.device)  # (B, H)
         allowed = torch.cat([prefix_mask[:, None, :].expand(B, H, P), torch.ones(B, H, H, dtype=torch.bool, device=prefix_mask.device)], 2)
         return positions, allowed  # (B, H), (B, H, P + H)
 
+    def state_cache(self, k, v, mask, state, ffns):
+        """pi0: run the state token (first in the suffix) through the expert layers and append its K/V to the cache.
+        It sees the valid prefix and itself, never the actions, so what it leaves is the same at every step."""
+        B = mask.shape[0]
+        positions = mask.long().sum(1, keepdim=True)  # right after the valid prefix
+        allowed = torch.cat([mask, torch.ones(B, 1, dtype=torch.bool, device=mask.device)], 1)[:, None]  # (B, 1, P + 1)
+        h, ks, vs = self.state_proj(state)[:, None], [], []
+        for i, layer in enumerate(self.expert_layers):
+            h, ki, vi = layer.forward_kv(h, positions, k[i], v[i], allowed, ffns[i])
+            ks.append(torch.cat([k[i], ki], 2))
+            vs.append(torch.cat([v[i], vi], 2))
+        return torch.stack(ks), torch.stack(vs), allowed[:, 0]
+
     def velocity(self, x_t, prefix_k, prefix_v, positions, allowed, mods, ffns):
         """One flow-matching velocity evaluation. x_t (B, H, D); ffns: one callable per layer."""
+        if self.pi0:  # mods: the time embedding (B, W), mixed into every action token
+            time = mods[:, None].expand(-1, x_t.shape[1], -1)
+            h = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(torch.cat([self.action_in_proj(x_t), time], -1))))
+            for i, layer in enumerate(self.expert_layers):
+                h = layer(h, positions, prefix_k[i], prefix_v[i], allowed, None, ffns[i])
+            return self.action_out_proj(self.expert_norm(h))
         layer_mods, final_mod = mods
         h = self.action_in_proj(x_t)
         for i, layer in enumerate(self.expert_layers):
@@ -338,12 +380,14 @@ class KinRTPolicy(nn.Module):
         x, mask = self.embed_prefix(images, image_masks, tokens, token_mask, state)
         out, k, v = self.encode_prefix(x, mask)
         routing = self.route(out, mask, router_noise, detach_router, straight_through) if self.router is not None else None
+        if self.pi0:  # the state token's K/V join the cache (with the routed expert's FFN)
+            k, v, mask = self.state_cache(k, v, mask, state, self.moe_ffns(routing[2] if routing is not None else None))
         return k, v, mask, routing
 
     @torch.no_grad()
     def sample_actions(self, obs: dict, noise: torch.Tensor, steps: int, force_expert: int | None = None, trajectory: bool = False):
         """Euler integration from t=1 (noise) to t=0 (normalized actions). The reference for export parity."""
-        k, v, mask, routing = self.prefix(**obs)
+        k, v, mask, routing = self.prefix(**obs)  # pi0: the state token's K/V made with the routed expert, even if forced
         weights = None
         if routing is not None:
             weights = routing[2]
@@ -369,7 +413,8 @@ class KinRTPolicy(nn.Module):
         )
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
         positions, allowed = self.suffix_geometry(mask)
-        pred = self.velocity(x_t, k, v, positions, allowed, self.modulations(t), self.moe_ffns(routing[2] if routing else None))
+        ffns = self.moe_ffns(routing[2] if routing else None)
+        pred = self.velocity(x_t, k, v, positions, allowed, self.modulations(t), ffns)
         return F.mse_loss(pred, noise - actions), routing
 
 

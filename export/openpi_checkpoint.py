@@ -94,12 +94,16 @@ def merge_lora(leaves: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def infer_config(
-    params: dict[str, np.ndarray], *, horizon: int = 50, max_tokens: int = 200, control_hz: float = 20.0, action_mode: str = "absolute"
+    params: dict[str, np.ndarray],
+    *,
+    horizon: int = 50,
+    max_tokens: int | None = None,
+    control_hz: float = 20.0,
+    action_mode: str = "absolute",
 ) -> KinRTConfig:
     """The model configuration the tree's shapes imply (what they cannot say: ``horizon``, ``max_tokens``, rate)."""
     need = lambda name: _leaf(params, name)  # noqa: E731
-    if "state_proj/kernel" in params or "action_time_mlp_in/kernel" in params:
-        raise OpenpiImportError("this is a pi0 checkpoint (state_proj, action_time_mlp_*); only pi0.5 checkpoints are imported so far")
+    pi0 = "action_time_mlp_in/kernel" in params  # pi0: state token and action-time MLP; pi0.5: time MLP for adaRMS
     if any(n.startswith(f"{LLM}/global_router_1/scale_adapter") for n in params):
         raise OpenpiImportError("this is a KinRT AdaMoE checkpoint (global_router_1/scale_adapter), which is not supported")
     patch = need(f"{IMG}/embedding/kernel")  # (p, p, 3, vit_width)
@@ -131,14 +135,15 @@ def infer_config(
         num_kv_heads=kv.shape[2],
         head_dim=q.shape[3],
         mlp_dim=need(f"{LLM}/layers/mlp/linear").shape[1],
-        max_tokens=max_tokens,
+        max_tokens=(48 if pi0 else 200) if max_tokens is None else max_tokens,  # openpi's max_token_len
         vocab_size=need(f"{LLM}/embedder/input_embedding").shape[0],
         expert_width=need(f"{LLM}/layers/attn/q_einsum_1/w").shape[2],
         expert_mlp_dim=need(f"{LLM}/layers/mlp_1/linear").shape[1],
         horizon=horizon,
         action_dim=need("action_in_proj/kernel").shape[0],
-        state_mode="tokens",  # pi0.5: the discretized state is written into the prompt
-        norm_mode="quantile",
+        state_mode="linear" if pi0 else "tokens",  # pi0.5 writes the discretized state into the prompt
+        norm_mode="zscore" if pi0 else "quantile",  # openpi's defaults for each
+        architecture="pi0" if pi0 else "pi05",
         action_mode=action_mode,  # a delta mask is a data transform of the training config, not in the weights
         control_hz=control_hz,
         **router,
@@ -258,6 +263,9 @@ def _state_dict(params: dict[str, np.ndarray], cfg: KinRTConfig) -> tuple[dict[s
         _geglu(put, f"{p}.mlp", take(f"{layers}/mlp/gating_einsum")[i], take(f"{layers}/mlp/linear")[i])
         e = f"expert_layers.{i}"
         for norm, name in (("input_norm", "pre_attention_norm_1"), ("post_attn_norm", "pre_ffw_norm_1")):
+            if cfg.architecture == "pi0":  # plain RMSNorm
+                put(f"{e}.{norm}.weight", take(f"{layers}/{name}/scale")[i])
+                continue
             put(f"{e}.{norm}.dense.weight", take(f"{layers}/{name}/Dense_0/kernel")[i].T)
             put(f"{e}.{norm}.dense.bias", take(f"{layers}/{name}/Dense_0/bias")[i])
         _geglu(put, f"{e}.ffn.shared", take(f"{layers}/mlp_1/gating_einsum")[i], take(f"{layers}/mlp_1/linear")[i])
@@ -265,11 +273,16 @@ def _state_dict(params: dict[str, np.ndarray], cfg: KinRTConfig) -> tuple[dict[s
             moe = f"{layers}/moe_1/expert_{k}"
             _geglu(put, f"{e}.ffn.experts.{k}", take(f"{moe}/gating_einsum")[i], take(f"{moe}/linear")[i])
     put("prefix_norm.weight", take(f"{LLM}/final_norm/scale"))
-    dense("expert_norm.dense", f"{LLM}/final_norm_1/Dense_0")
+    if cfg.architecture == "pi0":
+        put("expert_norm.weight", take(f"{LLM}/final_norm_1/scale"))
+        time = ("state_proj", "action_time_mlp_in", "action_time_mlp_out")
+    else:
+        dense("expert_norm.dense", f"{LLM}/final_norm_1/Dense_0")
+        time = ("time_mlp_in", "time_mlp_out")
     if cfg.num_experts:
         dense("router.net.0", f"{LLM}/global_router_1/context_proj")
         dense("router.net.1", f"{LLM}/global_router_1/router", bias=False)
-    for name in ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out"):
+    for name in ("action_in_proj", "action_out_proj", *time):
         dense(name, name)
     return out, used
 

@@ -90,7 +90,7 @@ def load_source(
         from export import openpi_checkpoint as jax_tree
 
         params = jax_tree.read_params(source.path)
-        config = jax_tree.infer_config(params, horizon=horizon, max_tokens=max_tokens or 200, action_mode=action_mode)
+        config = jax_tree.infer_config(params, horizon=horizon, max_tokens=max_tokens, action_mode=action_mode)
         model = jax_tree.load_policy(params, config)
         asset, state_stats, action_stats = jax_tree.read_norm_stats(source.path, asset_id)
     else:

@@ -16,6 +16,7 @@ from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ExportError
 from kinrt_edge.core.graph_io import EXPERT_INPUTS, EXPERT_OUTPUTS, PREFIX_OUTPUTS
 from kinrt_edge.core.joints import JOINT_NAMES
+from kinrt_edge.core.manifest_schema import validate
 from kinrt_edge.runtime.policy import Policy
 
 FIXTURE = Path(__file__).parent / "fixtures" / "openpi" / "pi05_dummy"
@@ -112,3 +113,33 @@ def test_stats_for_another_robot_are_refused(tmp_path, sp_model):
     stats_file.write_text(json.dumps(stats))
     result = CliRunner().invoke(app, ["export", str(step), "-o", str(tmp_path / "b"), "--tokenizer", str(sp_model)])
     assert result.exit_code != 0 and "cover 7 state and 7 action dimensions" in result.output
+
+
+def test_a_pi0_checkpoint_exports_to_graphs_that_act_as_openpi(tmp_path, sp_model):
+    """pi0's state token sees only the prefix and itself: the prefix graph appends its K/V to the cache, and the expert
+    graphs run the actions alone against it (exact: the same attention as openpi's joint suffix)."""
+    pi0 = FIXTURE.parent / "pi0_dummy"
+    args = ["export", str(pi0 / "checkpoint" / "100"), "-o", str(tmp_path / "b"), "--tokenizer", str(sp_model), "--parity-samples", "1"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((tmp_path / "b" / "manifest.json").read_text())
+    assert manifest["config"]["architecture"] == "pi0" and manifest["tokenizer"]["format"] == "pi0"
+    validate(manifest)
+    inputs = dict(np.load(pi0 / "inputs.npz"))
+    want = np.load(pi0 / "outputs.npz")["actions_steps10"]
+    policy = Policy.load(tmp_path / "b", threads=1)
+    for b in range(2):
+        images = np.stack([inputs[f"image_{c}_uint8"][b] for c in CAMERAS]).transpose(0, 3, 1, 2).astype(np.float32) / 255 * 2 - 1
+        feed = {
+            "images": images,
+            "image_masks": np.array([inputs[f"image_mask_{c}"][b] for c in CAMERAS]),
+            "tokens": inputs["tokenized_prompt"][b].astype(np.int64),
+            "token_mask": inputs["tokenized_prompt_mask"][b],
+            "state": inputs["state"][b],  # normalized, zero-padded to 32, as openpi feeds it
+        }
+        k, v, mask, _, expert = policy.prefix.run(list(PREFIX_OUTPUTS), feed)
+        actions = policy.experts[int(expert)].run(list(EXPERT_OUTPUTS), dict(zip(EXPERT_INPUTS, (inputs["noise"][b], k, v, mask))))[0]
+        assert np.abs(actions - want[b]).max() <= 1e-4 * np.abs(want[b]).max()
+    # and through the runtime: a 14-joint state in, z-scored and padded to 32 for the state token; 14 targets out
+    out = policy.infer({c: np.full((48, 64, 3), 120, np.uint8) for c in CAMERAS}, "press the button", np.zeros(14, np.float32), seed=0)
+    assert out.actions.shape == (50, 14) and np.isfinite(out.actions).all()

@@ -111,9 +111,7 @@ def test_a_wrongly_shaped_leaf_is_refused(params):
         load_policy(bad, infer_config(params))
 
 
-def test_pi0_and_adamoe_trees_are_refused_by_name(params):
-    with pytest.raises(OpenpiImportError, match="pi0 checkpoint"):
-        infer_config({**params, "action_time_mlp_in/kernel": np.zeros((2, 2), np.float32)})
+def test_adamoe_trees_are_refused_by_name(params):
     with pytest.raises(OpenpiImportError, match="AdaMoE"):
         infer_config({**params, "PaliGemma/llm/global_router_1/scale_adapter/kernel": np.zeros((2, 2), np.float32)})
 
@@ -165,3 +163,39 @@ def test_kinrt_routes_and_acts_as_the_public_code(kinrt):
         np.testing.assert_allclose(logits.numpy(), router["router_logits"], atol=1e-4, rtol=1e-4)
         reference = want[f"actions_steps{steps}"]
         assert np.abs(got.numpy() - reference).max() <= 1e-4 * np.abs(reference).max()
+
+
+# --- openpi's pi0 (state token first in the suffix, action-time MLP, plain RMSNorm): tests/fixtures/openpi/pi0_dummy ---
+
+PI0 = Path(__file__).parent / "fixtures" / "openpi" / "pi0_dummy"
+
+
+@pytest.fixture(scope="module")
+def pi0():
+    params = read_params(PI0 / "checkpoint" / "100")
+    return load_policy(params, infer_config(params))
+
+
+def test_a_pi0_tree_is_read_as_pi0(pi0):
+    c = pi0.cfg
+    assert (c.architecture, c.state_mode, c.norm_mode, c.max_tokens, c.depth, c.action_dim) == ("pi0", "linear", "zscore", 48, 2, 32)
+    assert c.prefix_len == 3 * 256 + 48 + 1 and not c.prefix_state_token  # the cache ends with the suffix state token's K/V
+
+
+def test_pi0_acts_as_openpi(pi0):
+    inputs, want = dict(np.load(PI0 / "inputs.npz")), np.load(PI0 / "outputs.npz")
+    obs = {**observation(inputs), "state": torch.from_numpy(inputs["state"])}  # normalized, zero-padded to 32 as openpi feeds it
+    inter = np.load(PI0 / "intermediates.npz")
+    with torch.no_grad():
+        x, mask = pi0.embed_prefix(**obs)
+        out, k, v = pi0.encode_prefix(x, mask)
+    valid = inter["prefix_mask"]
+    np.testing.assert_allclose(out.numpy()[valid], inter["prefix_out_final_norm"][valid], atol=2e-4, rtol=1e-3)
+    for steps in (1, 2, 10):
+        got, _ = pi0.sample_actions(obs, torch.from_numpy(inputs["noise"]), steps)
+        reference = want[f"actions_steps{steps}"]
+        assert np.abs(got.numpy() - reference).max() <= 1e-4 * np.abs(reference).max(), steps
+    moved = {**obs, "state": obs["state"] + 0.5}  # and the state token is really read
+    assert not torch.allclose(
+        pi0.sample_actions(moved, torch.from_numpy(inputs["noise"]), 2)[0], pi0.sample_actions(obs, torch.from_numpy(inputs["noise"]), 2)[0]
+    )

@@ -56,6 +56,11 @@ class KinRTConfig:
     time_min_period: float = 4e-3
     time_max_period: float = 4.0
 
+    # --- which of openpi's two action experts: "pi05" (time through adaRMS; the state in the prompt, or as one prefix
+    # token with state_mode="linear") or "pi0" (a state token first in the suffix, actions and time mixed by
+    # action_time_mlp, plain RMSNorm; state_mode="linear")
+    architecture: str = "pi05"
+
     def __post_init__(self):
         checks = {
             "router_type": self.router_type in ("linear", "mlp"),
@@ -67,6 +72,8 @@ class KinRTConfig:
             "vit_width % vit_heads": self.vit_width % self.vit_heads == 0,
             "top_k <= num_experts": self.num_experts == 0 or 1 <= self.top_k <= self.num_experts,
             "head_dim even (RoPE)": self.head_dim % 2 == 0,
+            "architecture": self.architecture in ("pi05", "pi0"),
+            "pi0 takes state_mode linear": self.architecture == "pi05" or self.state_mode == "linear",
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -82,13 +89,24 @@ class KinRTConfig:
         return self.action_dim if self.state_mode == "tokens" else 0
 
     @property
+    def prefix_state_token(self) -> bool:
+        """pi0.5 with state_mode="linear" gives the state one prefix token; pi0 puts it first in the suffix instead."""
+        return self.state_mode == "linear" and self.architecture == "pi05"
+
+    @property
     def prefix_len(self) -> int:
+        """Entries of the prefix K/V cache: image and prompt tokens, and one for a state token. pi0's state token
+        (first in the suffix) sees only the prefix and itself, so its K/V are fixed per observation: the prefix
+        graph appends them to the cache, and the expert graphs run the actions alone against it."""
         state_token = 1 if self.state_mode == "linear" else 0
         return len(self.camera_names) * self.tokens_per_image + self.max_tokens + state_token
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["camera_names"] = list(self.camera_names)
+        for name, default in ADDED_FIELDS.items():  # left out at their default: what older files hold, byte for byte
+            if d[name] == default:
+                del d[name]
         return d
 
     @classmethod
@@ -102,6 +120,10 @@ class KinRTConfig:
             d["camera_names"] = tuple(d["camera_names"])
         return cls(**d)
 
+
+# Fields added after bundles and checkpoints were first written: omitted from to_dict at their default, so the
+# manifests, checkpoints and sealed contract digests written before they existed stay what they were.
+ADDED_FIELDS = {"architecture": "pi05"}
 
 ROUTINGS = ("kinrt", "implicit", "dense")  # how `kinrt-edge train` trains the router: supervised, implicitly, or no experts
 

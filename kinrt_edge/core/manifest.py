@@ -22,7 +22,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from kinrt_edge.core.config import KinRTConfig
+from kinrt_edge.core.config import ADDED_FIELDS, KinRTConfig
 from kinrt_edge.core.errors import BundleError, KinRTError
 from kinrt_edge.core.fsio import atomic_write, sha256_file
 from kinrt_edge.core.graph_io import DTYPES, GraphSpec, TensorSpec, expected_io
@@ -172,7 +172,8 @@ class Manifest:
         if missing:
             raise BundleError(f"{where} lacks {', '.join(map(repr, missing))}; re-export the bundle")
         if isinstance(data["config"], dict):  # every config field is written: a default would silently change the model
-            missing = [f.name for f in dataclasses.fields(KinRTConfig) if f.name not in data["config"]]
+            # (but for the fields added since, left out at their default so older files stay what they were)
+            missing = [f.name for f in dataclasses.fields(KinRTConfig) if f.name not in data["config"] and f.name not in ADDED_FIELDS]
             if missing:
                 raise BundleError(f"{where}: config lacks {', '.join(map(repr, missing))}; re-export the bundle")
         try:
