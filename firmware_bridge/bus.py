@@ -118,6 +118,7 @@ class MotorBus:
         # Each channel opens with its own interface and device where the table names them ([channels.NAME]).
         specs = {ch: table.channel(ch) for ch in dict.fromkeys(self._channel_of)}
         self.channels: dict[str, tuple[str, str]] = {ch: (s.interface or interface, s.device or ch) for ch, s in specs.items()}
+        self._options = {ch: dict(s.options) for ch, s in specs.items()}
         self._proto: list[MotorProtocol] = [protocol_for(m.family) for m in self.motors]
         self._by_reply = {(ch, p.family, p.reply_key(m)): i for i, (ch, m, p) in enumerate(zip(self._channel_of, self.motors, self._proto))}
         self._families_on = {
@@ -162,7 +163,7 @@ class MotorBus:
             raise BridgeError(f"this MotorBus is {self.phase.value}; make a new one to open again")
         for ch, (interface, device) in self.channels.items():
             try:
-                self._buses[ch] = can.Bus(interface=interface, channel=device, bitrate=self.bitrate)
+                self._buses[ch] = can.Bus(interface=interface, channel=device, bitrate=self.bitrate, **self._options[ch])
             except (can.CanError, OSError, ValueError) as err:
                 self._close_buses()
                 where = f"{ch!r}" if device == ch else f"{ch!r} ({device})"

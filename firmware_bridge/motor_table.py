@@ -121,6 +121,7 @@ class ChannelSpec:
     name: str
     interface: str | None = None  # python-can interface; None: the one the bus is opened with
     device: str | None = None  # what python-can calls the channel (can0, a serial port); None: the name
+    options: tuple[tuple[str, object], ...] = ()  # more keyword arguments of the interface (set in code, not in the TOML)
 
 
 @dataclass(frozen=True)

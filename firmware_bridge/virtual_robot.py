@@ -37,6 +37,9 @@ from firmware_bridge.virtual_robstride import VirtualMotorSpec, VirtualRobstride
 AT_INTERFACE = "robstride_at"
 
 
+VIRTUAL_WRITE_TIMEOUT_S = 1.0  # see VirtualRobot.start
+
+
 class VirtualRobot:
     """Every motor of ``table`` simulated in-process; ``table`` (after ``start``) points the bus at them."""
 
@@ -69,9 +72,13 @@ class VirtualRobot:
                 if name in self._at:
                     cable = self.cables[name] = SerialCable(name=f"serial-cable-{self._devices[name]}")
                     host, adapter = cable.paths
-                    # The motor side needs no pacing and nothing to drain: the cable was made just now.
-                    self.at_buses[name] = RobStrideATBus(adapter, drain_quiet_s=0.0, frame_gap_s=0.0)
-                    channels.append(ChannelSpec(name, AT_INTERFACE, host))
+                    # The motor side needs no pacing and nothing to drain: the cable was made just now. Both ends share
+                    # this process's CPU and GIL with the policy, so a write may wait for the interpreter longer than
+                    # a real adapter ever makes it wait: a second, not 0.1 s, before a write counts as stuck.
+                    self.at_buses[name] = RobStrideATBus(
+                        adapter, drain_quiet_s=0.0, frame_gap_s=0.0, write_timeout_s=VIRTUAL_WRITE_TIMEOUT_S
+                    )
+                    channels.append(ChannelSpec(name, AT_INTERFACE, host, options=(("write_timeout_s", VIRTUAL_WRITE_TIMEOUT_S),)))
                 else:
                     channels.append(ChannelSpec(name, "virtual", self._devices[name]))
             self.table = dataclasses.replace(table, channels=tuple(channels))
