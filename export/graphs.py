@@ -71,7 +71,7 @@ class ExpertGraph(nn.Module):
         self.ffns = nn.ModuleList(layer.ffn.shared if dense else FoldedFFN(layer.ffn, expert) for layer in policy.expert_layers)
         with torch.no_grad():
             t = torch.tensor([1.0 - i / steps for i in range(steps)])
-            mods = policy.modulations(t)  # pi0.5: (T, L, 2, 3, W), (T, 3, W); pi0: the time embedding (T, W)
+            mods = policy.modulations(t)  # pi0.5: (T, L, 2, 3, W), (T, 3, W); pi0: the folded time bias (T, W)
         self.pi0 = policy.pi0
         self.register_buffer("layer_mods", mods if self.pi0 else mods[0])
         self.register_buffer("final_mods", mods if self.pi0 else mods[1])

@@ -329,10 +329,11 @@ class KinRTPolicy(nn.Module):
 
     def modulations(self, t: torch.Tensor):
         """All time-dependent constants of one step: per-layer (B, L, 2, 3, W) and final (B, 3, W);
-        pi0: the time embedding (B, W) that action_time_mlp mixes into every action token."""
+        pi0: the time half of action_time_mlp_in, folded to a bias (B, W) (its input is [action token, time])."""
         if self.pi0:
-            c = self.cfg
-            return sinusoidal_embedding(t, c.expert_width, c.time_min_period, c.time_max_period)
+            c, W = self.cfg, self.cfg.expert_width
+            time = sinusoidal_embedding(t, W, c.time_min_period, c.time_max_period)
+            return F.linear(time, self.action_time_mlp_in.weight[:, W:], self.action_time_mlp_in.bias)
         cond = self.time_condition(t)
         return torch.stack([layer.modulation(cond) for layer in self.expert_layers], 1), self.expert_norm.modulation(cond)
 
@@ -360,9 +361,10 @@ class KinRTPolicy(nn.Module):
 
     def velocity(self, x_t, prefix_k, prefix_v, positions, allowed, mods, ffns):
         """One flow-matching velocity evaluation. x_t (B, H, D); ffns: one callable per layer."""
-        if self.pi0:  # mods: the time embedding (B, W), mixed into every action token
-            time = mods[:, None].expand(-1, x_t.shape[1], -1)
-            h = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(torch.cat([self.action_in_proj(x_t), time], -1))))
+        if self.pi0:  # mods: the step's folded time bias (B, W); the action half of action_time_mlp_in stays a matmul
+            W = self.cfg.expert_width
+            mixed = F.linear(self.action_in_proj(x_t), self.action_time_mlp_in.weight[:, :W]) + mods[:, None]
+            h = self.action_time_mlp_out(F.silu(mixed))
             for i, layer in enumerate(self.expert_layers):
                 h = layer(h, positions, prefix_k[i], prefix_v[i], allowed, None, ffns[i])
             return self.action_out_proj(self.expert_norm(h))
