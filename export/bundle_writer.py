@@ -9,11 +9,13 @@ protobuf). Tensors that are byte-identical in every expert graph go to one
 from __future__ import annotations
 
 import contextlib
+import gc
 import hashlib
 import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import onnx_ir as ir
@@ -47,54 +49,61 @@ class DataFile:
         self.file.close()
 
 
-def _externalize(model: ir.Model, placement: dict[str, tuple[str, int, int]], root: Path) -> None:
-    """Point each placed initializer at (file, offset, length) instead of inline bytes."""
-    for name, value in model.graph.initializers.items():
-        if name in placement:
-            location, offset, length = placement[name]
-            tensor = value.const_value
-            value.const_value = ir.ExternalTensor(location, offset, length, tensor.dtype, shape=tensor.shape, name=name, base_dir=root)
+def _big(model: ir.Model) -> list[ir.Value]:
+    return [v for v in model.graph.initializers.values() if v.const_value.nbytes >= INLINE_BYTES]
 
 
-def _big_initializers(model: ir.Model) -> dict[str, bytes]:
-    out = {}
-    for name, value in model.graph.initializers.items():
-        data = value.const_value.tobytes()
-        if len(data) >= INLINE_BYTES:
-            out[name] = data
-    return out
+def _point_at(value: ir.Value, location: str, offset: int, length: int, root: Path) -> None:
+    """The initializer reads (file, offset, length) instead of holding its bytes, which are freed."""
+    tensor = value.const_value
+    value.const_value = ir.ExternalTensor(location, offset, length, tensor.dtype, shape=tensor.shape, name=value.name, base_dir=root)
+
+
+def _move_to(value: ir.Value, data: DataFile, root: Path) -> tuple[str, int, int]:
+    """Append the initializer's bytes to ``data`` (one tensor in memory at a time) and point the graph at them."""
+    raw = value.const_value.tobytes()
+    place = (data.path.name, data.append(raw), len(raw))
+    _point_at(value, *place, root)
+    return place
 
 
 def write_graph(model: ir.Model, root: Path, name: str) -> None:
     """One graph with its own data file: `<name>.onnx` + `<name>.data`."""
     data = DataFile(root / f"{name}.data")
-    placement = {n: (data.path.name, data.append(b), len(b)) for n, b in _big_initializers(model).items()}
+    for value in _big(model):
+        _move_to(value, data, root)
     data.close()
-    _externalize(model, placement, root)
     ir.save(model, root / f"{name}.onnx")
 
 
-def write_expert_graphs(models: list[ir.Model], root: Path) -> dict:
-    """Expert graphs sharing one data file for their common weights. Returns sharing figures for the manifest."""
-    tensors = [_big_initializers(m) for m in models]
-    digests = [{n: hashlib.sha256(b).digest() for n, b in t.items()} for t in tensors]
-    shared_names = [n for n in tensors[0] if all(d.get(n) == digests[0][n] for d in digests)]
-    shared = DataFile(root / "experts_shared.data")
-    shared_place = {n: (shared.path.name, shared.append(tensors[0][n]), len(tensors[0][n])) for n in shared_names}
-    shared.close()
-    own_bytes = 0
-    for k, (model, tensor_bytes) in enumerate(zip(models, tensors)):
-        own = DataFile(root / f"expert_{k}.data")
-        placement = dict(shared_place)
-        for n, b in tensor_bytes.items():
-            if n not in shared_place:
-                placement[n] = (own.path.name, own.append(b), len(b))
-                own_bytes += len(b)
+def write_expert_graphs(build: Callable[[int], ir.Model], count: int, root: Path) -> dict:
+    """``count`` expert graphs sharing one data file for the weights every one of them has byte for byte; ``build(k)``
+    makes graph k. Each is built twice (to find the common weights, then to write it) and dropped in between, so
+    only one expert's own weights are in memory at a time, whatever the model's size. Returns the manifest's figures."""
+    digests = lambda m: {v.name: hashlib.sha256(v.const_value.tobytes()).digest() for v in _big(m)}  # noqa: E731
+    first = digests(build(0))
+    common = set(first)
+    for k in range(1, count):
+        mine = digests(build(k))
+        common = {n for n in common if mine.get(n) == first[n]}
+        gc.collect()  # a graph is a web of reference cycles: its weights go only when collected
+    shared, shared_place, own_bytes = DataFile(root / "experts_shared.data"), {}, 0
+    for k in range(count):
+        model, own = build(k), DataFile(root / f"expert_{k}.data")
+        for value in _big(model):
+            if value.name not in common:
+                own_bytes += _move_to(value, own, root)[2]
+            elif value.name in shared_place:
+                _point_at(value, *shared_place[value.name], root)
+            else:
+                shared_place[value.name] = _move_to(value, shared, root)
         own.close()
-        _externalize(model, placement, root)
         ir.save(model, root / f"expert_{k}.onnx")
-    shared_bytes = sum(len(tensors[0][n]) for n in shared_names)
-    return {"shared_bytes": shared_bytes, "per_expert_bytes": own_bytes // max(len(models), 1), "shared_tensors": len(shared_names)}
+        del model
+        gc.collect()
+    shared.close()
+    shared_bytes = sum(length for _, _, length in shared_place.values())
+    return {"shared_bytes": shared_bytes, "per_expert_bytes": own_bytes // max(count, 1), "shared_tensors": len(shared_place)}
 
 
 def graph_spec(model: ir.Model, file: str) -> GraphSpec:

@@ -120,6 +120,9 @@ def train_cmd(
     seed: int = typer.Option(0, help="Seed of the initialisation, the sampler and the flow-matching noise."),
     threads: Optional[int] = typer.Option(None, min=1, help="torch threads (default: all cores)."),
     resume: bool = typer.Option(False, help="Continue from <output>.state if it exists."),
+    rtc_max_delay: int = typer.Option(
+        0, min=0, help="Training-time real-time chunking: give each chunk's first d <= D actions clean (flow time 0), not in the loss."
+    ),
 ):
     """Train a KinRT policy (flow matching + supervised router + balanced sampling) on CPU."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -138,6 +141,7 @@ def train_cmd(
         router_temperature=temperature,
         ema_decay=ema_decay,
         seed=seed,
+        rtc_max_delay=rtc_max_delay,
     )
     with Progress(
         TextColumn("[bold]train"),
@@ -234,6 +238,7 @@ def export_cmd(
             tokenizer=tokenizer,
             prompt_format=prompt_format,
             prompt_state_dim=None if isinstance(checkpoint, Path) else checkpoint.extra["source"].get("prompt_state_dim"),
+            release_model=True,  # nothing here runs the torch model after parity: free it before ORT loads the graphs
         )
         if quantize:
             manifest = quantize_bundle(fp32_dir, output, force=force, progress=lambda msg: status.update(msg))

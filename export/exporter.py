@@ -3,10 +3,16 @@
 The bundle is built in a temporary folder beside the target and moved into place only
 after parity passed and the manifest is written, so a failed export never leaves a
 half-written bundle and never destroys the previous one.
+
+Memory, for full-size models: each graph is written as soon as it is traced, tensor by
+tensor, and expert k's graph is built only while it is written; parity computes every
+torch reference first and frees the torch weights (``release_model``) before ONNX Runtime
+loads the graphs one at a time. The peak is the float32 torch model plus one traced graph.
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import warnings
 from collections.abc import Callable
@@ -15,12 +21,14 @@ from pathlib import Path
 
 import onnx_ir as ir
 import onnxscript.optimizer
+import onnxscript.rewriter
 import torch
+from onnx_ir.passes import common as common_passes
 
 from export import bundle_writer, tokenizer_file
 from export.checkpoint import Checkpoint, join_problems, load_checkpoint
 from export.graphs import ExpertGraph, FoldedFFN, PrefixGraph
-from export.parity import check_parity, parity_samples
+from export.parity import check_parity, parity_samples, rtc_spec
 from kinrt_edge.core.errors import ExportError
 from kinrt_edge.core.graph_io import EXPERT_INPUTS, EXPERT_OUTPUTS, PREFIX_OUTPUTS, prefix_input_names
 from kinrt_edge.core.manifest import CONTRACT_KEY, Manifest, contract_digest, write_manifest
@@ -30,6 +38,34 @@ FP32_TOLERANCE = 1e-4
 FOLD_LIMIT = 1024
 
 
+# onnxscript's default rewrite rules but SlicesSplit: its matcher walks the whole graph for every node it tries
+# (quadratic: 11 s at 4 unrolled layers, tens of minutes for a full-size expert graph) and these graphs have no
+# Slice pairs for it to merge. onnxscript 0.7.2 is pinned; its rule list has no public name.
+REWRITE_RULES = [rule for rule in onnxscript.rewriter._DEFAULT_REWRITE_RULES if rule.name != "SlicesSplit"]
+
+
+def optimize(model: ir.Model) -> ir.Model:
+    """onnxscript.optimizer.optimize's passes (inline; twice fold + rewrite; lift, dedup, CSE) with REWRITE_RULES."""
+    common_passes.InlinePass()(model)
+    for _ in range(2):
+        folded = onnxscript.optimizer.fold_constants(model, input_size_limit=FOLD_LIMIT, output_size_limit=FOLD_LIMIT)
+        before = len(model.graph)
+        model = onnxscript.rewriter.rewrite(model, REWRITE_RULES)
+        if not folded.modified and len(model.graph) == before:
+            break
+    for cleanup in (
+        common_passes.RemoveUnusedNodesPass(),
+        common_passes.LiftConstantsToInitializersPass(lift_all_constants=True, size_limit=0),
+        common_passes.LiftSubgraphInitializersToMainGraphPass(),
+        common_passes.DeduplicateInitializersPass(),
+        common_passes.CommonSubexpressionEliminationPass(),
+        common_passes.OutputFixPass(),
+        common_passes.NameFixPass(),
+    ):
+        cleanup(model)
+    return model
+
+
 def to_ir(module: torch.nn.Module, args: tuple, input_names: list[str], output_names: list[str]) -> ir.Model:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -37,7 +73,7 @@ def to_ir(module: torch.nn.Module, args: tuple, input_names: list[str], output_n
         program = torch.onnx.export(
             module, args, None, dynamo=True, optimize=False, verbose=False, input_names=input_names, output_names=output_names
         )
-    model = onnxscript.optimizer.optimize(program.model, input_size_limit=FOLD_LIMIT, output_size_limit=FOLD_LIMIT)
+    model = optimize(program.model)
     for node in model.graph.all_nodes():  # stack traces per node would make the graphs several times larger
         node.metadata_props.clear()
     return model
@@ -57,6 +93,34 @@ def _swap_expert_weights(model: ir.Model, graph: ExpertGraph, expert: int) -> ir
     return clone
 
 
+def _write_graphs(model, sample, steps: int, digest: str, tmp: Path, progress) -> tuple:
+    """Trace the prefix graph and expert 0's, write them and the other experts' into ``tmp``: (prefix spec, expert
+    specs, sharing figures). The graphs' own copies of the weights go when this returns; the torch model's stay."""
+    cfg = model.cfg
+    prefix_inputs = list(prefix_input_names(cfg.state_mode))
+    example = tuple(torch.from_numpy(sample.graph_inputs[n]) for n in prefix_inputs)
+    prefix_graph = PrefixGraph(model).eval()
+    progress("exporting the prefix graph")
+    prefix_ir = to_ir(prefix_graph, example, prefix_inputs, list(PREFIX_OUTPUTS))
+    prefix_ir.metadata_props[CONTRACT_KEY] = digest
+    prefix_spec = bundle_writer.graph_spec(prefix_ir, "prefix.onnx")
+    bundle_writer.write_graph(prefix_ir, tmp, "prefix")  # written before the next trace: one graph's copies at a time
+    del prefix_ir
+    gc.collect()  # the traced program and its IR are reference cycles
+    with torch.no_grad():
+        k, v, mask, _, _ = prefix_graph(*example)
+    expert_graph = ExpertGraph(model, 0, steps).eval()
+    progress(f"exporting the expert graph ({steps} Euler steps unrolled)")
+    example = tuple(torch.from_numpy(a) for a in sample.expert_feed(k.numpy(), v.numpy(), mask.numpy()).values())
+    expert_ir = to_ir(expert_graph, example, list(EXPERT_INPUTS), list(EXPERT_OUTPUTS))
+    experts = max(cfg.num_experts, 1)
+    expert_specs = tuple(bundle_writer.graph_spec(expert_ir, f"expert_{e}.onnx") for e in range(experts))  # one graph, k weights
+    progress("writing the expert graphs")
+    build = lambda e: expert_ir if e == 0 else _swap_expert_weights(expert_ir, expert_graph, e)  # noqa: E731
+    sharing = bundle_writer.write_expert_graphs(build, experts, tmp)
+    return prefix_spec, expert_specs, sharing
+
+
 def export_bundle(
     checkpoint: str | Path | Checkpoint,
     out_dir: str | Path,
@@ -69,13 +133,17 @@ def export_bundle(
     tokenizer: str | Path | None = None,
     prompt_format: str | None = None,
     prompt_state_dim: int | None = None,
+    release_model: bool = False,
 ) -> Manifest:
     """``tokenizer``: a SentencePiece `.model` file (PaliGemma's) the bundle carries and the runtime prompts with, in
-    openpi's ``prompt_format`` (default: the one the model's state_mode takes); None keeps the checkpoint's tokenizer."""
+    openpi's ``prompt_format`` (default: the one the model's state_mode takes); None keeps the checkpoint's tokenizer.
+    ``release_model``: free the torch model's weights once parity's torch side has run (the model cannot run after;
+    always done for a checkpoint loaded here), so a full-size model and its graphs are never in memory together."""
     out_dir = Path(out_dir)
     bundle_writer.check_target(out_dir, force)  # before loading: refusing must not wait for a large checkpoint
     bundle_writer.remove_stale_staging(out_dir)
-    ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+    loaded_here = not isinstance(checkpoint, Checkpoint)
+    ckpt = load_checkpoint(checkpoint) if loaded_here else checkpoint
     cfg, model = ckpt.config, ckpt.model.eval()
     problems = ckpt.problems()  # load_checkpoint refuses these too; a Checkpoint object may come from anywhere
     if problems:
@@ -98,32 +166,17 @@ def export_bundle(
         raise ExportError("--prompt-format applies to a SentencePiece tokenizer; pass --tokenizer paligemma_tokenizer.model too")
 
     samples = parity_samples(ckpt, parity_count, seed)
-    prefix_inputs = list(prefix_input_names(cfg.state_mode))
-    example = tuple(torch.from_numpy(samples[0].graph_inputs[n]) for n in prefix_inputs)
-    prefix_graph = PrefixGraph(model).eval()
-    progress("exporting the prefix graph")
-    prefix_ir = to_ir(prefix_graph, example, prefix_inputs, list(PREFIX_OUTPUTS))
-    with torch.no_grad():
-        k, v, mask, _, _ = prefix_graph(*example)
-    expert_graph = ExpertGraph(model, 0, steps).eval()
-    progress(f"exporting the expert graph ({steps} Euler steps unrolled)")
-    noise = torch.from_numpy(samples[0].noise)
-    expert_ir = to_ir(expert_graph, (noise, k, v, mask), list(EXPERT_INPUTS), list(EXPERT_OUTPUTS))
-    expert_irs = [expert_ir] + [_swap_expert_weights(expert_ir, expert_graph, e) for e in range(1, max(cfg.num_experts, 1))]
-
+    rtc = rtc_spec(cfg)
     with bundle_writer.staged_bundle(out_dir) as tmp:
-        prefix_spec = bundle_writer.graph_spec(prefix_ir, "prefix.onnx")
-        expert_specs = tuple(bundle_writer.graph_spec(m, f"expert_{e}.onnx") for e, m in enumerate(expert_irs))
         # what the graphs are exported for, sealed into the prefix graph (hashed in the manifest): see contract_digest
-        prefix_ir.metadata_props[CONTRACT_KEY] = contract_digest(
-            cfg, steps, ckpt.joint_names, ckpt.delta_mask, ckpt.state_stats, ckpt.action_stats, ckpt.tokenizer
-        )
-        bundle_writer.write_graph(prefix_ir, tmp, "prefix")
-        sharing = bundle_writer.write_expert_graphs(expert_irs, tmp)
+        digest = contract_digest(cfg, steps, ckpt.joint_names, ckpt.delta_mask, ckpt.state_stats, ckpt.action_stats, ckpt.tokenizer, rtc)
+        prefix_spec, expert_specs, sharing = _write_graphs(model, samples[0], steps, digest, tmp, progress)
         if tokenizer is not None:  # hashed into the manifest's files with the graphs by write_manifest
             tokenizer_file.copy_into(ckpt.tokenizer, tokenizer, tmp)
         progress(f"checking parity against torch on {len(samples)} seeded observations")
-        report = check_parity(ckpt, tmp / prefix_spec.file, [tmp / g.file for g in expert_specs], steps, samples)
+        report = check_parity(
+            ckpt, tmp / prefix_spec.file, [tmp / g.file for g in expert_specs], steps, samples, release_model=release_model or loaded_here
+        )
         if not report.worst() <= tolerance or report.router_agreement < 1.0:  # `not <=`: NaN fails
             raise ExportError(
                 f"parity failed: max abs error {report.worst():.3g} (tolerance {tolerance:g}), router agreement "
@@ -144,6 +197,7 @@ def export_bundle(
             checkpoint_extra=ckpt.extra,
             # the prompts `train` saw per task, so the runtime prompts each task the same way; None when unknown
             task_prompts=ckpt.extra.get("task_prompts"),
+            rtc=rtc,
         )
         manifest = write_manifest(tmp, manifest)
     return replace(manifest, root=out_dir)

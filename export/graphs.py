@@ -2,7 +2,7 @@
 
 PrefixGraph:  images, image_masks, tokens, token_mask[, state] ->
               prefix_k, prefix_v (L, Hkv, P, hd), prefix_mask (P,), router_probs (N,), expert () int64
-ExpertGraph:  noise (H, D), prefix_k, prefix_v, prefix_mask -> actions (H, D) normalized
+ExpertGraph:  noise (H, D), prefix_k, prefix_v, prefix_mask, action_prefix (H, D), delay () -> actions (H, D) normalized
               (pi0: the state token's K/V are the cache's last entry, made by the prefix graph)
               [, trajectory (T+1, H, D) when built for tests]
 
@@ -62,29 +62,54 @@ class FoldedFFN(nn.Module):
 
 
 class ExpertGraph(nn.Module):
+    """The unrolled Euler loop of one expert, with real-time chunking in the graph: the first ``delay`` actions are
+    committed (``action_prefix``, normalized). A model trained with prefix conditioning sees them clean at time 0
+    (per-token time constants, both precomputed); any other is inpainted (the committed region of x_t replaced by
+    the committed actions noised to the step's time). delay = 0 computes exactly what the graph computed before."""
+
     def __init__(self, policy: KinRTPolicy, expert: int, steps: int, trajectory: bool = False):
         super().__init__()
         self.policy = policy
         self.steps = steps
         self.trajectory = trajectory
+        self.prefix_conditioned = bool(policy.cfg.rtc_max_delay)
         dense = policy.cfg.num_experts == 0  # dense baseline: the shared FFN alone
         self.ffns = nn.ModuleList(layer.ffn.shared if dense else FoldedFFN(layer.ffn, expert) for layer in policy.expert_layers)
         with torch.no_grad():
             t = torch.tensor([1.0 - i / steps for i in range(steps)])
             mods = policy.modulations(t)  # pi0.5: (T, L, 2, 3, W), (T, 3, W); pi0: the folded time bias (T, W)
+            clean = policy.modulations(torch.zeros(1))  # time 0: the committed actions' constants (prefix conditioning)
         self.pi0 = policy.pi0
         self.register_buffer("layer_mods", mods if self.pi0 else mods[0])
         self.register_buffer("final_mods", mods if self.pi0 else mods[1])
+        self.register_buffer("clean_layer_mods", clean if self.pi0 else clean[0])
+        self.register_buffer("clean_final_mods", clean if self.pi0 else clean[1])
 
-    def forward(self, noise, prefix_k, prefix_v, prefix_mask):
-        # noise (H, D); prefix_k/v (L, Hkv, P, hd); prefix_mask (P,)
+    def _mods(self, i: int, committed):
+        """Step i's time constants, per token (time 0 where committed) for a prefix-conditioned model."""
+        layer, final = self.layer_mods[i : i + 1], self.final_mods[i : i + 1]
+        if self.prefix_conditioned:
+            tokens = committed[0, :, 0]  # (H,)
+            if self.pi0:  # (1, W) -> (1, H, W)
+                return torch.where(tokens[None, :, None], self.clean_layer_mods[:, None], layer[:, None])
+            layer = torch.where(tokens[None, None, :, None, None, None], self.clean_layer_mods[:, :, None], layer[:, :, None])
+            final = torch.where(tokens[None, :, None, None], self.clean_final_mods[:, None], final[:, None])
+        return layer if self.pi0 else (layer, final)
+
+    def forward(self, noise, prefix_k, prefix_v, prefix_mask, action_prefix, delay):
+        # noise, action_prefix (H, D); prefix_k/v (L, Hkv, P, hd); prefix_mask (P,); delay () int64
         k, v = prefix_k[:, None], prefix_v[:, None]  # (L, 1, Hkv, P, hd)
         positions, allowed = self.policy.suffix_geometry(prefix_mask[None])
-        x, dt, xs = noise[None], -1.0 / self.steps, [noise]
+        committed = self.policy.committed(delay, 1)  # (1, H, 1)
+        prefix, eps = action_prefix[None], noise[None]
+        x, dt, xs = eps, -1.0 / self.steps, [noise]
         for i in range(self.steps):  # unrolled: fixed T
-            mods = self.layer_mods[i : i + 1] if self.pi0 else (self.layer_mods[i : i + 1], self.final_mods[i : i + 1])
-            x = x + dt * self.policy.velocity(x, k, v, positions, allowed, mods, list(self.ffns))
+            t = 1.0 - i / self.steps
+            x = self.policy.fix_committed(x, t, eps, prefix, committed, self.prefix_conditioned)
+            x = x + dt * self.policy.velocity(x, k, v, positions, allowed, self._mods(i, committed), list(self.ffns))
             xs.append(x[0])
+        x = self.policy.fix_committed(x, 0.0, eps, prefix, committed, self.prefix_conditioned)
+        xs[-1] = x[0]
         return (x[0], torch.stack(xs)) if self.trajectory else x[0]
 
 

@@ -55,13 +55,15 @@ class AdaRMSNorm(nn.Module):
         self.dense = nn.Linear(cond_dim, 3 * dim)
 
     def modulation(self, cond: torch.Tensor) -> torch.Tensor:
-        return self.dense(cond).unflatten(-1, (3, -1))  # (B, 3, dim): scale, shift, gate
+        return self.dense(cond).unflatten(-1, (3, -1))  # (B, [S,] 3, dim): scale, shift, gate
 
     def forward(self, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
-        # x (B, S, dim); mod (B, 3, dim)
+        # x (B, S, dim); mod (B, 3, dim), or (B, S, 3, dim) per token (training-time RTC: committed actions at time 0)
+        if mod.dim() == 3:
+            mod = mod[:, None]
         xf = x.float()
         y = (xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)).type_as(x)
-        return y * (1.0 + mod[:, None, 0]) + mod[:, None, 1]
+        return y * (1.0 + mod[:, :, 0]) + mod[:, :, 1]
 
 
 class GeGLU(nn.Module):
@@ -107,7 +109,7 @@ def rope(x: torch.Tensor, positions: torch.Tensor, theta: float) -> torch.Tensor
     inv_freq = theta ** (-torch.arange(half, dtype=torch.float32, device=x.device) / half)  # (half,)
     angles = positions.to(torch.float32)[..., None] * inv_freq  # (B, S, half)
     sin, cos = angles.sin()[:, None], angles.cos()[:, None]  # (B, 1, S, half)
-    x1, x2 = x[..., :half], x[..., half:]
+    x1, x2 = x.chunk(2, dim=-1)  # one Split in the graph, not two Slices
     return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1)
 
 
@@ -215,16 +217,20 @@ class ExpertLayer(nn.Module):
         self.ffn = MoEFFN(cfg.expert_width, cfg.expert_mlp_dim, cfg.num_experts)
 
     def modulation(self, cond: torch.Tensor) -> torch.Tensor:
-        return torch.stack([self.input_norm.modulation(cond), self.post_attn_norm.modulation(cond)], 1)  # (B, 2, 3, W)
+        # cond (B, [S,] W) -> (B, [S,] 2, 3, W)
+        return torch.stack([self.input_norm.modulation(cond), self.post_attn_norm.modulation(cond)], -3)
 
     def forward(self, x, positions, prefix_k, prefix_v, allowed, mod, ffn):
-        # mod (B, 2, 3, W): [attention, ffn] x [scale, shift, gate], or None (pi0: no modulation, gates 1); ffn on (B, S, W)
+        # mod (B, 2, 3, W) or per token (B, S, 2, 3, W): [attention, ffn] x [scale, shift, gate], or None (pi0: no
+        # modulation, gates 1); ffn on (B, S, W)
         if mod is None:
             return self.forward_kv(x, positions, prefix_k, prefix_v, allowed, ffn)[0]
-        q, k, v = self.attn.qkv(self.input_norm(x, mod[:, 0]), positions)
+        if mod.dim() == 4:
+            mod = mod[:, None]  # one modulation for every token
+        q, k, v = self.attn.qkv(self.input_norm(x, mod[:, :, 0]), positions)
         k, v = torch.cat([prefix_k, k], 2), torch.cat([prefix_v, v], 2)  # (B, Hkv, P + H, hd)
-        x = x + self.attn.o(attend(q, k, v, allowed)) * mod[:, None, 0, 2]
-        return x + ffn(self.post_attn_norm(x, mod[:, 1])) * mod[:, None, 1, 2]
+        x = x + self.attn.o(attend(q, k, v, allowed)) * mod[:, :, 0, 2]
+        return x + ffn(self.post_attn_norm(x, mod[:, :, 1])) * mod[:, :, 1, 2]
 
     def forward_kv(self, x, positions, prefix_k, prefix_v, allowed, ffn):
         """pi0's unmodulated layer; also returns the layer's own K/V (B, Hkv, S, hd), which the state token leaves."""
@@ -235,10 +241,10 @@ class ExpertLayer(nn.Module):
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int, min_period: float, max_period: float) -> torch.Tensor:
-    """pi0.5 time embedding: [sin, cos] of t over geometrically spaced periods. t (B,) -> (B, dim)."""
+    """pi0.5 time embedding: [sin, cos] of t over geometrically spaced periods. t (B,) or per token (B, S) -> (..., dim)."""
     fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=t.device)
     period = min_period * (max_period / min_period) ** fraction
-    angles = t.to(torch.float64)[:, None] * (2 * math.pi / period)[None]
+    angles = t.to(torch.float64)[..., None] * (2 * math.pi / period)
     return torch.cat([angles.sin(), angles.cos()], -1).to(torch.float32)
 
 
@@ -325,11 +331,12 @@ class KinRTPolicy(nn.Module):
     def time_condition(self, t: torch.Tensor) -> torch.Tensor:
         c = self.cfg
         emb = sinusoidal_embedding(t, c.expert_width, c.time_min_period, c.time_max_period)
-        return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(emb))))  # (B, W)
+        return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(emb))))  # (B, [S,] W)
 
     def modulations(self, t: torch.Tensor):
         """All time-dependent constants of one step: per-layer (B, L, 2, 3, W) and final (B, 3, W);
-        pi0: the time half of action_time_mlp_in, folded to a bias (B, W) (its input is [action token, time])."""
+        pi0: the time half of action_time_mlp_in, folded to a bias (B, W) (its input is [action token, time]).
+        ``t`` per token (B, S) (training-time RTC) gives the same with a token axis: (B, L, S, 2, 3, W), (B, S, 3, W), (B, S, W)."""
         if self.pi0:
             c, W = self.cfg, self.cfg.expert_width
             time = sinusoidal_embedding(t, W, c.time_min_period, c.time_max_period)
@@ -363,7 +370,7 @@ class KinRTPolicy(nn.Module):
         """One flow-matching velocity evaluation. x_t (B, H, D); ffns: one callable per layer."""
         if self.pi0:  # mods: the step's folded time bias (B, W); the action half of action_time_mlp_in stays a matmul
             W = self.cfg.expert_width
-            mixed = F.linear(self.action_in_proj(x_t), self.action_time_mlp_in.weight[:, :W]) + mods[:, None]
+            mixed = F.linear(self.action_in_proj(x_t), self.action_time_mlp_in.weight[:, :W]) + (mods if mods.dim() == 3 else mods[:, None])
             h = self.action_time_mlp_out(F.silu(mixed))
             for i, layer in enumerate(self.expert_layers):
                 h = layer(h, positions, prefix_k[i], prefix_v[i], allowed, None, ffns[i])
@@ -386,10 +393,48 @@ class KinRTPolicy(nn.Module):
             k, v, mask = self.state_cache(k, v, mask, state, self.moe_ffns(routing[2] if routing is not None else None))
         return k, v, mask, routing
 
+    def committed(self, delay: torch.Tensor | None, batch: int) -> torch.Tensor | None:
+        """(B, H, 1) bool: the first ``delay`` (B,) actions of each chunk, already committed to the robot (RTC)."""
+        if delay is None:
+            return None
+        return (torch.arange(self.cfg.horizon, device=delay.device)[None] < delay.reshape(batch, 1))[..., None]
+
+    def step_modulations(self, t: float, batch: int, committed: torch.Tensor | None):
+        """The time constants of one Euler step at time ``t``; per token when the model was trained with prefix
+        conditioning and some actions are committed (those sit at time 0, clean)."""
+        t = torch.full((batch,), t)
+        if committed is None or not self.cfg.rtc_max_delay:
+            return self.modulations(t)
+        return self.modulations(torch.where(committed[..., 0], 0.0, t[:, None]))
+
+    @staticmethod
+    def fix_committed(x, t: float, noise, action_prefix, committed, prefix_conditioned: bool):
+        """x_t with its committed actions put back: clean (prefix conditioning, time 0) or noised to the step's time
+        (inpainting, RTC's guidance-free baseline for models not trained that way)."""
+        if committed is None:
+            return x
+        known = action_prefix if prefix_conditioned else t * noise + (1.0 - t) * action_prefix
+        return torch.where(committed, known, x)
+
     @torch.no_grad()
-    def sample_actions(self, obs: dict, noise: torch.Tensor, steps: int, force_expert: int | None = None, trajectory: bool = False):
-        """Euler integration from t=1 (noise) to t=0 (normalized actions). The reference for export parity."""
+    def sample_actions(
+        self,
+        obs: dict,
+        noise: torch.Tensor,
+        steps: int,
+        force_expert: int | None = None,
+        trajectory: bool = False,
+        action_prefix: torch.Tensor | None = None,
+        delay: torch.Tensor | None = None,
+    ):
+        """Euler integration from t=1 (noise) to t=0 (normalized actions). The reference for export parity.
+        ``action_prefix`` (B, H, D) normalized and ``delay`` (B,): the first ``delay`` actions are committed (RTC)."""
         k, v, mask, routing = self.prefix(**obs)  # pi0: the state token's K/V made with the routed expert, even if forced
+        return self.denoise(k, v, mask, routing, noise, steps, force_expert, trajectory, action_prefix, delay), routing
+
+    @torch.no_grad()
+    def denoise(self, k, v, mask, routing, noise, steps: int, force_expert=None, trajectory=False, action_prefix=None, delay=None):
+        """sample_actions after the prefix: from its K/V, mask and routing (computed once for several denoisings)."""
         weights = None
         if routing is not None:
             weights = routing[2]
@@ -397,27 +442,40 @@ class KinRTPolicy(nn.Module):
                 weights = F.one_hot(torch.full((noise.shape[0],), force_expert), self.cfg.num_experts).float()
         positions, allowed = self.suffix_geometry(mask)
         ffns = self.moe_ffns(weights)
+        B, trained = noise.shape[0], bool(self.cfg.rtc_max_delay)
+        committed = self.committed(delay, B)
         x, dt, xs = noise, -1.0 / steps, [noise]
         for i in range(steps):
-            t = torch.full((noise.shape[0],), 1.0 - i / steps)
-            x = x + dt * self.velocity(x, k, v, positions, allowed, self.modulations(t), ffns)
+            t = 1.0 - i / steps
+            x = self.fix_committed(x, t, noise, action_prefix, committed, trained)
+            x = x + dt * self.velocity(x, k, v, positions, allowed, self.step_modulations(t, B, committed), ffns)
             xs.append(x)
-        return torch.stack(xs, 1) if trajectory else x, routing
+        xs[-1] = x = self.fix_committed(x, 0.0, noise, action_prefix, committed, trained)  # at t = 0: the clean committed actions
+        return torch.stack(xs, 1) if trajectory else x
 
-    def loss(self, obs: dict, actions: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, router_noise=None, implicit_routing=False):
+    def loss(
+        self, obs: dict, actions: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, router_noise=None, implicit_routing=False, delay=None
+    ):
         """Flow-matching loss: x_t = t*noise + (1-t)*a, target noise - a. Returns (loss, routing).
 
         KinRT (default): the router reads the prefix through a stop-gradient and is trained by its own
         supervised loss. ``implicit_routing``: no stop-gradient, the router learns from the action loss only.
+        ``delay`` (B,): training-time RTC, the first ``delay`` actions given clean at time 0 and left out of the loss.
         """
         k, v, mask, routing = self.prefix(
             **obs, router_noise=router_noise, detach_router=not implicit_routing, straight_through=implicit_routing
         )
-        x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
+        committed = self.committed(delay, actions.shape[0])
+        tt = t[:, None, None] if committed is None else torch.where(committed, 0.0, t[:, None, None])  # (B, 1 | H, 1)
+        x_t = tt * noise + (1 - tt) * actions
         positions, allowed = self.suffix_geometry(mask)
         ffns = self.moe_ffns(routing[2] if routing else None)
-        pred = self.velocity(x_t, k, v, positions, allowed, self.modulations(t), ffns)
-        return F.mse_loss(pred, noise - actions), routing
+        pred = self.velocity(x_t, k, v, positions, allowed, self.modulations(t if committed is None else tt[..., 0]), ffns)
+        if committed is None:
+            return F.mse_loss(pred, noise - actions), routing
+        free = (~committed).to(pred.dtype)  # (B, H, 1)
+        squared = (pred - (noise - actions)).pow(2) * free
+        return squared.sum() / (free.sum() * pred.shape[-1]).clamp(min=1.0), routing
 
 
 def init_weights(model: nn.Module, seed: int) -> None:

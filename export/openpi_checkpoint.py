@@ -50,7 +50,8 @@ def params_dir(path: str | Path) -> Path:
 
 
 def read_params(path: str | Path) -> dict[str, np.ndarray]:
-    """The checkpoint's leaves as float32 numpy arrays by path, Orbax's ``params`` item and trailing ``value`` stripped."""
+    """The checkpoint's leaves by path, Orbax's ``params`` item and trailing ``value`` stripped, in their stored dtype
+    (bf16 as served: widened to float32 leaf by leaf as they are mapped, so a full-size tree is never held twice)."""
     try:
         import jax
         import orbax.checkpoint as ocp
@@ -70,7 +71,8 @@ def read_params(path: str | Path) -> dict[str, np.ndarray]:
             keys = keys[1:]
         if keys and keys[-1] == "value":  # nnx.State leaves (restore_params strips them too)
             keys = keys[:-1]
-        leaves["/".join(keys)] = np.asarray(value, dtype=np.float32)  # bf16 checkpoints (as served) widen exactly
+        leaves["/".join(keys)] = np.asarray(value)
+    del restored
     return merge_lora(leaves)
 
 
@@ -85,10 +87,10 @@ def merge_lora(leaves: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         base = name[: -len("/lora_a")] + "/w" if name.endswith("/lora_a") else name[: -len("_lora_a")]
         if base not in leaves:
             raise OpenpiImportError(f"LoRA factor {name} adapts {base}, which the checkpoint does not have")
-        delta = np.matmul(a, leaves[b_name])
+        delta = np.matmul(a.astype(np.float32), leaves[b_name].astype(np.float32))
         if delta.shape != leaves[base].shape:
             raise OpenpiImportError(f"LoRA {name} @ {b_name} has shape {delta.shape}, {base} has {leaves[base].shape}")
-        merged[base] = leaves[base] + delta
+        merged[base] = leaves[base].astype(np.float32) + delta.astype(np.float32)
         del merged[name], merged[b_name]
     return merged
 
@@ -150,10 +152,13 @@ def infer_config(
     )
 
 
-def load_policy(params: dict[str, np.ndarray], config: KinRTConfig) -> KinRTPolicy:
-    """A KinRTPolicy holding the checkpoint's weights; refuses leaves it did not expect or did not find, and wrong shapes."""
-    mapped, used = _state_dict(params, config)
-    return policy_from(mapped, sorted(set(params) - used), config)
+def load_policy(params: dict[str, np.ndarray], config: KinRTConfig, *, consume: bool = False) -> KinRTPolicy:
+    """A KinRTPolicy holding the checkpoint's weights; refuses leaves it did not expect or did not find, and wrong shapes.
+    ``consume``: drop each leaf from ``params`` once mapped, so a full-size bf16 tree and its float32 model are never
+    both whole in memory (the export's way; the leaves left are the ones nothing took)."""
+    names = set(params)
+    mapped, used = _state_dict(params if consume else dict(params), config)
+    return policy_from(mapped, sorted(names - used), config)
 
 
 def policy_from(mapped: dict[str, torch.Tensor], unused: list[str], config: KinRTConfig) -> KinRTPolicy:
@@ -161,7 +166,8 @@ def policy_from(mapped: dict[str, torch.Tensor], unused: list[str], config: KinR
     (``unused``: checkpoint names no parameter took); else one OpenpiImportError naming what does not fit."""
     if unused:
         raise OpenpiImportError(f"{len(unused)} checkpoint leaves are not mapped onto the model: {', '.join(unused[:12])}")
-    model = KinRTPolicy(config)
+    with torch.device("meta"):  # no init: the weights are the checkpoint's, taken as they are (assign=True)
+        model = KinRTPolicy(config)
     expected = model.state_dict()
     missing = sorted(set(expected) - set(mapped))
     if missing:
@@ -169,7 +175,7 @@ def policy_from(mapped: dict[str, torch.Tensor], unused: list[str], config: KinR
     wrong = [f"{k} {tuple(v.shape)} (model {tuple(expected[k].shape)})" for k, v in mapped.items() if v.shape != expected[k].shape]
     if wrong:
         raise OpenpiImportError(f"shapes differ from the config inferred from the checkpoint: {'; '.join(wrong[:8])}")
-    model.load_state_dict(mapped, strict=True)
+    model.load_state_dict(mapped, strict=True, assign=True)
     return model.eval()
 
 
@@ -205,12 +211,15 @@ def _leaf(params: dict[str, np.ndarray], name: str) -> np.ndarray:
 
 
 def _state_dict(params: dict[str, np.ndarray], cfg: KinRTConfig) -> tuple[dict[str, torch.Tensor], set[str]]:
+    """Leaf by leaf (a scanned leaf feeds every layer, then is dropped from ``params``): the peak is the float32 model."""
     used: set[str] = set()
     out: dict[str, torch.Tensor] = {}
 
     def take(name: str) -> np.ndarray:
+        value = _leaf(params, name)
         used.add(name)
-        return _leaf(params, name)
+        del params[name]
+        return value
 
     def put(key: str, value: np.ndarray) -> None:
         out[key] = torch.from_numpy(np.ascontiguousarray(value, dtype=np.float32))
@@ -220,58 +229,60 @@ def _state_dict(params: dict[str, np.ndarray], cfg: KinRTConfig) -> tuple[dict[s
         if bias:
             put(f"{key}.bias", take(f"{name}/bias"))
 
+    def scanned(key: str, name: str, layout=lambda w: w) -> None:  # leading depth axis -> one parameter per layer
+        for i, w in enumerate(take(name)):
+            put(key.format(i=i), layout(w))
+
     # SigLIP: conv stem (HWIO -> OIHW), learned positions, scanned encoder blocks, final LayerNorm, head = projector
     put("vision.patch.weight", take(f"{IMG}/embedding/kernel").transpose(3, 2, 0, 1))
     put("vision.patch.bias", take(f"{IMG}/embedding/bias"))
     put("vision.positions", take(f"{IMG}/pos_embedding")[0])
+    v = "vision.layers.{i}"
+    for ln, name in (("ln1", "LayerNorm_0"), ("ln2", "LayerNorm_1")):
+        scanned(f"{v}.{ln}.weight", f"{ENCODER}/{name}/scale")
+        scanned(f"{v}.{ln}.bias", f"{ENCODER}/{name}/bias")
+    # query/key/value (width, heads, hd) -> one fused (3 * width, width) projection, q then k then v
     attn = f"{ENCODER}/MultiHeadDotProductAttention_0"
+    qkv = [take(f"{attn}/{p}/kernel") for p in ("query", "key", "value")]
     for i in range(cfg.vit_depth):
-        v = f"vision.layers.{i}"
-        for ln, name in (("ln1", "LayerNorm_0"), ("ln2", "LayerNorm_1")):
-            put(f"{v}.{ln}.weight", take(f"{ENCODER}/{name}/scale")[i])
-            put(f"{v}.{ln}.bias", take(f"{ENCODER}/{name}/bias")[i])
-        # query/key/value (width, heads, hd) -> one fused (3 * width, width) projection, q then k then v
-        put(
-            f"{v}.qkv.weight",
-            np.concatenate([take(f"{attn}/{p}/kernel")[i].reshape(cfg.vit_width, -1).T for p in ("query", "key", "value")]),
-        )
-        put(f"{v}.qkv.bias", np.concatenate([take(f"{attn}/{p}/bias")[i].reshape(-1) for p in ("query", "key", "value")]))
-        put(f"{v}.out.weight", take(f"{attn}/out/kernel")[i].reshape(-1, cfg.vit_width).T)  # (heads, hd, width)
-        put(f"{v}.out.bias", take(f"{attn}/out/bias")[i])
-        for fc, name in (("fc1", "Dense_0"), ("fc2", "Dense_1")):
-            put(f"{v}.{fc}.weight", take(f"{ENCODER}/MlpBlock_0/{name}/kernel")[i].T)
-            put(f"{v}.{fc}.bias", take(f"{ENCODER}/MlpBlock_0/{name}/bias")[i])
+        put(v.format(i=i) + ".qkv.weight", np.concatenate([w[i].reshape(cfg.vit_width, -1).T for w in qkv]))
+    qkv = [take(f"{attn}/{p}/bias") for p in ("query", "key", "value")]
+    for i in range(cfg.vit_depth):
+        put(v.format(i=i) + ".qkv.bias", np.concatenate([b[i].reshape(-1) for b in qkv]))
+    del qkv
+    scanned(f"{v}.out.weight", f"{attn}/out/kernel", lambda w: w.reshape(-1, cfg.vit_width).T)  # (heads, hd, width)
+    scanned(f"{v}.out.bias", f"{attn}/out/bias")
+    for fc, name in (("fc1", "Dense_0"), ("fc2", "Dense_1")):
+        scanned(f"{v}.{fc}.weight", f"{ENCODER}/MlpBlock_0/{name}/kernel", lambda w: w.T)
+        scanned(f"{v}.{fc}.bias", f"{ENCODER}/MlpBlock_0/{name}/bias")
     put("vision.post_ln.weight", take(f"{IMG}/Transformer/encoder_norm/scale"))
     put("vision.post_ln.bias", take(f"{IMG}/Transformer/encoder_norm/bias"))
     dense("projector", f"{IMG}/head")
 
-    # Gemma: embedding, then per layer the prefix stream (no suffix) and the action expert (suffix _1)
+    # Gemma: embedding, then the prefix stream (no suffix) and the action expert (suffix _1), scanned over depth
     put("embed.weight", take(f"{LLM}/embedder/input_embedding"))
     layers = f"{LLM}/layers"
-    for i in range(cfg.depth):
-        for stream, sfx in ((f"prefix_layers.{i}", ""), (f"expert_layers.{i}", "_1")):
-            q = take(f"{layers}/attn/q_einsum{sfx}/w")[i]  # (heads, width, hd)
-            kv = take(f"{layers}/attn/kv_einsum{sfx}/w")[i]  # (2, kv_heads, width, hd)
-            o = take(f"{layers}/attn/attn_vec_einsum{sfx}/w")[i]  # (heads, hd, width)
-            put(f"{stream}.attn.q.weight", q.transpose(0, 2, 1).reshape(-1, q.shape[1]))
-            put(f"{stream}.attn.k.weight", kv[0].transpose(0, 2, 1).reshape(-1, kv.shape[2]))
-            put(f"{stream}.attn.v.weight", kv[1].transpose(0, 2, 1).reshape(-1, kv.shape[2]))
-            put(f"{stream}.attn.o.weight", o.reshape(-1, o.shape[2]).T)
-        p = f"prefix_layers.{i}"
-        put(f"{p}.input_norm.weight", take(f"{layers}/pre_attention_norm/scale")[i])
-        put(f"{p}.post_attn_norm.weight", take(f"{layers}/pre_ffw_norm/scale")[i])
-        _geglu(put, f"{p}.mlp", take(f"{layers}/mlp/gating_einsum")[i], take(f"{layers}/mlp/linear")[i])
-        e = f"expert_layers.{i}"
-        for norm, name in (("input_norm", "pre_attention_norm_1"), ("post_attn_norm", "pre_ffw_norm_1")):
-            if cfg.architecture == "pi0":  # plain RMSNorm
-                put(f"{e}.{norm}.weight", take(f"{layers}/{name}/scale")[i])
-                continue
-            put(f"{e}.{norm}.dense.weight", take(f"{layers}/{name}/Dense_0/kernel")[i].T)
-            put(f"{e}.{norm}.dense.bias", take(f"{layers}/{name}/Dense_0/bias")[i])
-        _geglu(put, f"{e}.ffn.shared", take(f"{layers}/mlp_1/gating_einsum")[i], take(f"{layers}/mlp_1/linear")[i])
-        for k in range(cfg.num_experts):
-            moe = f"{layers}/moe_1/expert_{k}"
-            _geglu(put, f"{e}.ffn.experts.{k}", take(f"{moe}/gating_einsum")[i], take(f"{moe}/linear")[i])
+    for stream, sfx in (("prefix_layers.{i}", ""), ("expert_layers.{i}", "_1")):
+        scanned(f"{stream}.attn.q.weight", f"{layers}/attn/q_einsum{sfx}/w", lambda q: q.transpose(0, 2, 1).reshape(-1, q.shape[1]))
+        kv = take(f"{layers}/attn/kv_einsum{sfx}/w")  # (depth, 2, kv_heads, width, hd)
+        for i, (k, v_) in enumerate(kv):
+            put(f"{stream.format(i=i)}.attn.k.weight", k.transpose(0, 2, 1).reshape(-1, k.shape[1]))
+            put(f"{stream.format(i=i)}.attn.v.weight", v_.transpose(0, 2, 1).reshape(-1, v_.shape[1]))
+        del kv
+        scanned(f"{stream}.attn.o.weight", f"{layers}/attn/attn_vec_einsum{sfx}/w", lambda o: o.reshape(-1, o.shape[2]).T)
+    p, e = "prefix_layers.{i}", "expert_layers.{i}"
+    scanned(f"{p}.input_norm.weight", f"{layers}/pre_attention_norm/scale")
+    scanned(f"{p}.post_attn_norm.weight", f"{layers}/pre_ffw_norm/scale")
+    _geglu(take, put, f"{p}.mlp", f"{layers}/mlp")
+    for norm, name in (("input_norm", "pre_attention_norm_1"), ("post_attn_norm", "pre_ffw_norm_1")):
+        if cfg.architecture == "pi0":  # plain RMSNorm
+            scanned(f"{e}.{norm}.weight", f"{layers}/{name}/scale")
+            continue
+        scanned(f"{e}.{norm}.dense.weight", f"{layers}/{name}/Dense_0/kernel", lambda w: w.T)
+        scanned(f"{e}.{norm}.dense.bias", f"{layers}/{name}/Dense_0/bias")
+    _geglu(take, put, f"{e}.ffn.shared", f"{layers}/mlp_1")
+    for k in range(cfg.num_experts):
+        _geglu(take, put, f"{e}.ffn.experts.{k}", f"{layers}/moe_1/expert_{k}")
     put("prefix_norm.weight", take(f"{LLM}/final_norm/scale"))
     if cfg.architecture == "pi0":
         put("expert_norm.weight", take(f"{LLM}/final_norm_1/scale"))
@@ -287,8 +298,10 @@ def _state_dict(params: dict[str, np.ndarray], cfg: KinRTConfig) -> tuple[dict[s
     return out, used
 
 
-def _geglu(put, key: str, gating: np.ndarray, linear: np.ndarray) -> None:
-    """Gemma's gating_einsum (2, width, hidden) = [gate, up]; linear (hidden, width) = down."""
-    put(f"{key}.gate.weight", gating[0].T)
-    put(f"{key}.up.weight", gating[1].T)
-    put(f"{key}.down.weight", linear.T)
+def _geglu(take, put, key: str, name: str) -> None:
+    """Gemma's scanned gating_einsum (depth, 2, width, hidden) = [gate, up]; linear (depth, hidden, width) = down."""
+    for i, gating in enumerate(take(f"{name}/gating_einsum")):
+        put(f"{key.format(i=i)}.gate.weight", gating[0].T)
+        put(f"{key.format(i=i)}.up.weight", gating[1].T)
+    for i, linear in enumerate(take(f"{name}/linear")):
+        put(f"{key.format(i=i)}.down.weight", linear.T)

@@ -197,7 +197,7 @@ def quantize_bundle(
             expert_specs = tuple(bundle_writer.graph_spec(m, f"expert_{k}.onnx") for k, m in enumerate(expert_irs))
             _check_same_io(source, prefix_spec, expert_specs)
             bundle_writer.write_graph(prefix_ir, tmp, "prefix")
-            sharing = bundle_writer.write_expert_graphs(expert_irs, tmp)
+            sharing = bundle_writer.write_expert_graphs(expert_irs.__getitem__, len(expert_irs), tmp)
             if isinstance(source.tokenizer, PaliGemmaTokenizer):  # the variant prompts with the same model file
                 tokenizer_file.copy_into(source.tokenizer, source.path(source.tokenizer.file), tmp)
         details = {

@@ -1,14 +1,16 @@
-"""openpi PyTorch and LeRobot pi0.5 checkpoints (``model.safetensors``) read into this repository's KinRTPolicy.
+"""openpi PyTorch and LeRobot pi0.5 / pi0 checkpoints (``model.safetensors``) read into this repository's KinRTPolicy.
 
     tensors, layout = read_safetensors(path)       # openpi: paligemma_with_expert.*, LeRobot: the same under "model."
     config = infer_config(tensors, variants)       # widths from the shapes, heads from openpi's variant names
     policy = load_policy(tensors, config)          # every tensor mapped, or OpenpiImportError naming them
 
-Both are the PyTorch port of openpi's pi0.5 (``src/openpi/models_pytorch``; LeRobot's ``policies/pi05``), with
-Hugging Face names: ``paligemma.model.vision_tower`` (SigLIP), ``multi_modal_projector``, ``language_model`` (the
-prefix stream; its embedding is stored once, as the tied ``paligemma.lm_head``), ``gemma_expert`` (the action
-expert, adaRMS norms as ``.dense``). Linear weights are already (out, in). What the shapes cannot say (heads and
-head_dim) comes from the variant names in ``config.json``, openpi's Gemma configs (``models/gemma.py``).
+Both are the PyTorch port of openpi's pi0.5 and pi0 (``src/openpi/models_pytorch``; LeRobot's ``policies/pi05``,
+``policies/pi0``), with Hugging Face names: ``paligemma.model.vision_tower`` (SigLIP), ``multi_modal_projector``,
+``language_model`` (the prefix stream; its embedding is stored once, as the tied ``paligemma.lm_head``),
+``gemma_expert`` (the action expert: pi0.5's adaRMS norms as ``.dense``, pi0's plain RMSNorm ``.weight``). pi0 has
+``state_proj`` and ``action_time_mlp_*`` where pi0.5 has ``time_mlp_*``. Linear weights are already (out, in). What the
+shapes cannot say (heads and head_dim) comes from the variant names in ``config.json``, openpi's Gemma configs
+(``models/gemma.py``).
 """
 
 from __future__ import annotations
@@ -31,6 +33,9 @@ VISION = f"{PG}.model.vision_tower.vision_model"
 LANGUAGE = f"{PG}.model.language_model"
 EXPERT = "paligemma_with_expert.gemma_expert.model"
 UNUSED = ("paligemma_with_expert.gemma_expert.lm_head.weight",)  # the expert never reads tokens: an untrained init
+PI0_ONLY = ("state_proj", "action_time_mlp_in", "action_time_mlp_out")  # pi0.5 has time_mlp_in/out instead
+# LeRobot's normalization_mapping (STATE, ACTION) -> ours; openpi: z-score for pi0, quantiles for pi0.5
+LEROBOT_NORM = {"MEAN_STD": "zscore", "QUANTILES": "quantile"}
 
 # openpi's Gemma variants (models/gemma.py get_config): (width, depth, mlp_dim, heads, kv_heads, head_dim)
 GEMMA_VARIANTS = {
@@ -65,10 +70,9 @@ def read_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], Layout]:
         raise OpenpiImportError(f"cannot read {weights}: {type(err).__name__}: {err}") from None
     lerobot = config.get("type") in ("pi05", "pi0") or any(k.startswith("model.paligemma_with_expert.") for k in tensors)
     if lerobot:
-        if config.get("type") == "pi0":
-            raise OpenpiImportError(f"{config_file}: a LeRobot pi0 policy; only pi0.5 is imported so far")
         tensors = {k.removeprefix("model."): v for k, v in tensors.items()}
-    tensors = {k: np.asarray(v, dtype=np.float32) for k, v in tensors.items()}  # bf16 files (as served) widen exactly
+    for name in list(tensors):  # bf16 files (as served) widen exactly; one at a time, so the file is never held twice
+        tensors[name] = np.asarray(tensors.pop(name), dtype=np.float32)
     return tensors, Layout("LeRobot" if lerobot else "openpi PyTorch", weights, config)
 
 
@@ -83,25 +87,20 @@ def infer_config(
     """The model configuration: widths and depths from the shapes, heads from the variants ``config.json`` names.
     ``vit_heads``: the weights cannot say SigLIP's head count; openpi's So400m/14 has 16, any other tower must say its own."""
     need = lambda name: _tensor(tensors, name)  # noqa: E731
-    if "state_proj.weight" in tensors or "action_time_mlp_in.weight" in tensors:
-        raise OpenpiImportError(f"{layout.weights}: a pi0 checkpoint (state_proj, action_time_mlp_*); only pi0.5 is imported so far")
+    pi0 = _architecture(tensors, layout) == "pi0"
     streams = {}
     for role, prefix in (("paligemma_variant", LANGUAGE), ("action_expert_variant", EXPERT)):
         variant = layout.config.get(role, "gemma_2b" if role == "paligemma_variant" else "gemma_300m")  # openpi's defaults
         if variant not in GEMMA_VARIANTS:
             raise OpenpiImportError(f"{layout.weights}: {role} {variant!r} is not one of openpi's: {', '.join(GEMMA_VARIANTS)}")
-        width, depth, mlp, heads, kv_heads, head_dim = GEMMA_VARIANTS[variant]
-        found = (
-            need(f"{prefix}.layers.0.mlp.down_proj.weight").shape[0],
-            _depth(tensors, prefix),
-            need(f"{prefix}.layers.0.mlp.up_proj.weight").shape[0],
-        )
-        if found != (width, depth, mlp):
+        width, _, mlp, heads, kv_heads, head_dim = GEMMA_VARIANTS[variant]
+        found = need(f"{prefix}.layers.0.mlp.down_proj.weight").shape[0], need(f"{prefix}.layers.0.mlp.up_proj.weight").shape[0]
+        if found != (width, mlp):  # the depth is counted, not taken from the variant: a shallower model still maps layer by layer
             raise OpenpiImportError(
-                f"{layout.weights}: config.json says {role} {variant!r} (width, depth, mlp {width}, {depth}, {mlp}) but the weights "
-                f"are {found[0]} wide, {found[1]} deep, mlp {found[2]}"
+                f"{layout.weights}: config.json says {role} {variant!r} (width {width}, mlp {mlp}) but the weights "
+                f"are {found[0]} wide, mlp {found[1]}"
             )
-        streams[role] = (width, depth, mlp, heads, kv_heads, head_dim)
+        streams[role] = (width, _depth(tensors, prefix), mlp, heads, kv_heads, head_dim)
     width, depth, mlp, heads, kv_heads, head_dim = streams["paligemma_variant"]
     expert_width, expert_depth, expert_mlp, *expert_heads = streams["action_expert_variant"]
     if expert_depth != depth or tuple(expert_heads) != (heads, kv_heads, head_dim):
@@ -131,15 +130,16 @@ def infer_config(
         num_kv_heads=kv_heads,
         head_dim=head_dim,
         mlp_dim=mlp,
-        max_tokens=max_tokens or int(layout.config.get("tokenizer_max_length", 200)),
+        max_tokens=max_tokens or int(layout.config.get("tokenizer_max_length", 48 if pi0 else 200)),  # openpi's max_token_len
         vocab_size=need(f"{PG}.lm_head.weight").shape[0],
         expert_width=expert_width,
         expert_mlp_dim=expert_mlp,
         num_experts=0,
         horizon=horizon,
         action_dim=need("action_in_proj.weight").shape[1],
-        state_mode="tokens",
-        norm_mode="quantile",
+        state_mode="linear" if pi0 else "tokens",  # pi0: one state_proj token of the state padded to action_dim
+        norm_mode=_norm_mode(layout, "zscore" if pi0 else "quantile"),
+        architecture="pi0" if pi0 else "pi05",
         action_mode=action_mode,  # a data transform of the training config: the weights cannot say it
     )
 
@@ -160,6 +160,14 @@ def load_policy(tensors: dict[str, np.ndarray], config: KinRTConfig) -> KinRTPol
         put(f"{key}.weight", take(f"{name}.weight"))
         if bias:
             put(f"{key}.bias", take(f"{name}.bias"))
+
+    pi0 = config.architecture == "pi0"
+
+    def expert_norm(key: str, name: str) -> None:  # pi0: plain RMSNorm (Gemma's 1 + w); pi0.5: adaRMS modulation
+        if pi0:
+            put(f"{key}.weight", take(f"{name}.weight"))
+        else:
+            linear(f"{key}.dense", f"{name}.dense")
 
     put("vision.patch.weight", take(f"{VISION}.embeddings.patch_embedding.weight"))
     put("vision.patch.bias", take(f"{VISION}.embeddings.patch_embedding.bias"))
@@ -187,11 +195,12 @@ def load_policy(tensors: dict[str, np.ndarray], config: KinRTConfig) -> KinRTPol
         for ours, theirs in (("gate", "gate_proj"), ("up", "up_proj"), ("down", "down_proj")):
             linear(f"{p}.mlp.{ours}", f"{e}.mlp.{theirs}", bias=False)
             linear(f"expert_layers.{i}.ffn.shared.{ours}", f"{EXPERT}.layers.{i}.mlp.{theirs}", bias=False)
-        linear(f"expert_layers.{i}.input_norm.dense", f"{EXPERT}.layers.{i}.input_layernorm.dense")
-        linear(f"expert_layers.{i}.post_attn_norm.dense", f"{EXPERT}.layers.{i}.post_attention_layernorm.dense")
+        for ours, theirs in (("input_norm", "input_layernorm"), ("post_attn_norm", "post_attention_layernorm")):
+            expert_norm(f"expert_layers.{i}.{ours}", f"{EXPERT}.layers.{i}.{theirs}")
     put("prefix_norm.weight", take(f"{LANGUAGE}.norm.weight"))
-    linear("expert_norm.dense", f"{EXPERT}.norm.dense")
-    for name in ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out"):
+    expert_norm("expert_norm", f"{EXPERT}.norm")
+    time = PI0_ONLY if pi0 else ("time_mlp_in", "time_mlp_out")
+    for name in ("action_in_proj", "action_out_proj", *time):
         linear(name, name)
 
     return policy_from(out, sorted(set(tensors) - used), config)
@@ -223,8 +232,35 @@ def read_norm_stats(layout: Layout, asset_id: str | None = None) -> tuple[str, N
 
 def _tensor(tensors: dict[str, np.ndarray], name: str) -> np.ndarray:
     if name not in tensors:
-        raise OpenpiImportError(f"the checkpoint has no tensor {name}: not an openpi / LeRobot pi0.5 model.safetensors?")
+        raise OpenpiImportError(f"the checkpoint has no tensor {name}: not an openpi / LeRobot pi0.5 or pi0 model.safetensors?")
     return tensors[name]
+
+
+def _architecture(tensors: dict[str, np.ndarray], layout: Layout) -> str:
+    """pi0 or pi05, from the tensors (openpi's converter writes no type); LeRobot's ``type`` must agree with them."""
+    found = "pi0" if any(f"{name}.weight" in tensors for name in PI0_ONLY) else "pi05"
+    said = layout.config.get("type") if layout.kind == "LeRobot" else None
+    if said in ("pi0", "pi05") and said != found:
+        raise OpenpiImportError(
+            f"{layout.weights}: config.json says type {said!r} but the tensors are {found}'s "
+            f"({'state_proj, action_time_mlp_*' if found == 'pi0' else 'time_mlp_*, no state_proj'})"
+        )
+    return found
+
+
+def _norm_mode(layout: Layout, default: str) -> str:
+    """LeRobot says its normalization in config.json (pi0: MEAN_STD, pi0.5: QUANTILES by default); openpi's converter
+    does not, so openpi's default for the architecture holds. State and actions must share one mode here."""
+    mapping = layout.config.get("normalization_mapping") if layout.kind == "LeRobot" else None
+    if not mapping:
+        return default
+    modes = {mapping.get(part) for part in ("STATE", "ACTION")}
+    if len(modes) != 1 or (mode := modes.pop()) not in LEROBOT_NORM:
+        raise OpenpiImportError(
+            f"{layout.weights}: normalization_mapping STATE {mapping.get('STATE')!r}, ACTION {mapping.get('ACTION')!r}: "
+            f"this runtime normalizes state and actions alike, by {' or '.join(LEROBOT_NORM)}"
+        )
+    return LEROBOT_NORM[mode]
 
 
 def _depth(tensors: dict[str, np.ndarray], prefix: str) -> int:

@@ -5,8 +5,8 @@
 
 Recognized: this repository's ``ckpt.pt``; an openpi / KinRT JAX checkpoint (an Orbax ``<step>`` directory:
 ``params/`` plus ``assets/<asset_id>/norm_stats.json``); an openpi PyTorch checkpoint (``model.safetensors``, from
-openpi's converter, with ``config.json`` and ``assets/`` beside it); a LeRobot pi0.5 ``pretrained_model`` folder
-(``config.json`` of ``type`` pi05, ``model.safetensors``, the normalizer's statistics in ``policy_preprocessor.json``).
+openpi's converter, with ``config.json`` and ``assets/`` beside it); a LeRobot pi0.5 or pi0 ``pretrained_model`` folder
+(``config.json`` of ``type`` pi05 or pi0, ``model.safetensors``, the normalizer's statistics in ``policy_preprocessor.json``).
 """
 
 from __future__ import annotations
@@ -91,7 +91,8 @@ def load_source(
 
         params = jax_tree.read_params(source.path)
         config = jax_tree.infer_config(params, horizon=horizon, max_tokens=max_tokens, action_mode=action_mode)
-        model = jax_tree.load_policy(params, config)
+        model = jax_tree.load_policy(params, config, consume=True)
+        del params
         asset, state_stats, action_stats = jax_tree.read_norm_stats(source.path, asset_id)
     else:
         from export import safetensors_checkpoint as torch_file
@@ -100,7 +101,8 @@ def load_source(
         config = torch_file.infer_config(tensors, layout, max_tokens=max_tokens, vit_heads=vit_heads, action_mode=action_mode)
         model = torch_file.load_policy(tensors, config)
         asset, state_stats, action_stats = torch_file.read_norm_stats(layout, asset_id)
-        if layout.kind == "LeRobot":  # LeRobot pads the state to max_state_dim before writing it into the prompt
+        # LeRobot pads the state to max_state_dim before writing it into pi0.5's prompt (pi0 reads it through state_proj)
+        if layout.kind == "LeRobot" and config.state_mode == "tokens":
             ckpt = _checkpoint(source, model, asset, state_stats, action_stats, action_mode)
             ckpt.extra["source"]["prompt_state_dim"] = int(layout.config.get("max_state_dim", config.action_dim))
             return ckpt
@@ -126,7 +128,8 @@ def _checkpoint(source: Source, model, asset: str, state_stats, action_stats, ac
 def describe(config) -> str:
     """What an imported model is, in one line, for the CLI."""
     c = config
-    kind = f"KinRT MoE ({c.num_experts} experts, top-{c.top_k}, {c.router_type} router)" if c.num_experts else "dense pi0.5"
+    base = "pi0" if c.architecture == "pi0" else "pi0.5"
+    kind = f"KinRT MoE on {base} ({c.num_experts} experts, top-{c.top_k}, {c.router_type} router)" if c.num_experts else f"dense {base}"
     return (
         f"{kind}: SigLIP {c.vit_width} wide x {c.vit_depth} (patch {c.patch_size}, {c.image_size} px), prefix {c.width} x {c.depth}, "
         f"expert {c.expert_width}, {c.num_heads} heads / {c.num_kv_heads} KV / head_dim {c.head_dim}, vocabulary {c.vocab_size}, "

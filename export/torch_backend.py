@@ -31,6 +31,11 @@ class TorchPolicy:
         self.steps = steps
         self.transform = self.ckpt.transform()
 
+    @property
+    def max_delay(self) -> int:
+        """Committed actions infer() takes (real-time chunking), as the bundle exported from this checkpoint does."""
+        return self.cfg.rtc_max_delay or self.cfg.horizon - 1
+
     def _ffns(self, expert: int | None) -> list:
         if self.model.router is None:
             return [layer.ffn.shared for layer in self.model.expert_layers]
@@ -39,7 +44,13 @@ class TorchPolicy:
 
     @torch.inference_mode()
     def infer(
-        self, images: dict[str, np.ndarray], prompt: str, state: np.ndarray, seed: int | None = None, expert: int | None = None
+        self,
+        images: dict[str, np.ndarray],
+        prompt: str,
+        state: np.ndarray,
+        seed: int | None = None,
+        expert: int | None = None,
+        committed: np.ndarray | None = None,
     ) -> PolicyOutput:
         cfg, model, clock = self.cfg, self.model, time.perf_counter
         t0 = clock()
@@ -47,7 +58,15 @@ class TorchPolicy:
         feed = self.transform.prefix_inputs(images, prompt, state)
         obs = {k: torch.from_numpy(v)[None] for k, v in feed.items()}  # batch of one
         noise = np.random.default_rng(seed).standard_normal((cfg.horizon, cfg.action_dim)).astype(np.float32)
-        x = torch.from_numpy(noise)[None]  # (1, H, D)
+        x = eps = torch.from_numpy(noise)[None]  # (1, H, D)
+        d = 0 if committed is None else len(committed)
+        if not 0 <= d <= self.max_delay:
+            raise ObservationError(f"{d} committed actions, this model takes at most {self.max_delay}")
+        prefix = torch.zeros_like(x)
+        if d:
+            prefix[0, :d] = torch.from_numpy(self.transform.model_actions(np.asarray(committed, np.float32), state))
+        marked = model.committed(torch.tensor([d]), 1) if d else None
+        trained = bool(cfg.rtc_max_delay)
         t1 = clock()
         k, v, mask, routing = model.prefix(**obs)
         t2 = clock()
@@ -58,9 +77,11 @@ class TorchPolicy:
         ffns = self._ffns(chosen)
         positions, allowed = model.suffix_geometry(mask)
         t3 = clock()
-        for i in range(self.steps):  # Euler from t=1 (noise) to t=0
-            t = torch.full((1,), 1.0 - i / self.steps)
-            x = x + (-1.0 / self.steps) * model.velocity(x, k, v, positions, allowed, model.modulations(t), ffns)
+        for i in range(self.steps):  # Euler from t=1 (noise) to t=0, the committed actions put back at each step
+            t = 1.0 - i / self.steps
+            x = model.fix_committed(x, t, eps, prefix, marked, trained)
+            x = x + (-1.0 / self.steps) * model.velocity(x, k, v, positions, allowed, model.step_modulations(t, 1, marked), ffns)
+        x = model.fix_committed(x, 0.0, eps, prefix, marked, trained)
         t4 = clock()
         normalized = x[0].numpy()
         actions = self.transform.joint_targets(normalized, state)

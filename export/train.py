@@ -7,7 +7,9 @@ The paper's recipe at a size this machine allows:
   * alpha-balanced sampling with replacement (alpha = 0.5: weight n_y^-alpha);
   * baselines with the same budget: ``dense`` (no routed experts) and ``implicit`` (router trained only
     through the action loss, straight-through top-1);
-  * a training init with adaLN-Zero (`init_for_training`) and an EMA of the weights in the checkpoint.
+  * a training init with adaLN-Zero (`init_for_training`) and an EMA of the weights in the checkpoint;
+  * optionally training-time real-time chunking (``rtc_max_delay``): per-token flow time, the committed
+    prefix clean at time 0 and masked out of the loss.
 
 Everything the model sees is precomputed once: frames are stored at the model's resolution by
 `collect`, prompts are tokenized per frame, chunks normalized. Training is deterministic for a
@@ -57,6 +59,9 @@ class TrainConfig:
     ema_decay: float = 0.999  # the checkpoint holds an EMA of the weights (0 = the raw weights)
     seed: int = 0
     save_every: int = 500
+    # training-time real-time chunking (arXiv 2512.05964): each sample's first d ~ U{0..D} actions given clean at
+    # flow time 0 and left out of the loss, so at run time the committed actions can be fed the same way; 0 = off
+    rtc_max_delay: int = 0
 
 
 @dataclass
@@ -165,7 +170,11 @@ def training_step(model: KinRTPolicy, obs: dict, actions: torch.Tensor, labels: 
     noise = torch.randn(actions.shape, generator=gen)
     routed = model.router is not None
     router_noise = torch.randn((B, model.cfg.num_experts), generator=gen) * tc.router_noise_std if routed else None
-    action_loss, routing = model.loss(obs, actions, noise, t, router_noise=router_noise, implicit_routing=tc.routing == "implicit")
+    D = model.cfg.rtc_max_delay
+    delay = torch.randint(0, D + 1, (B,), generator=gen) if D else None
+    action_loss, routing = model.loss(
+        obs, actions, noise, t, router_noise=router_noise, implicit_routing=tc.routing == "implicit", delay=delay
+    )
     router_loss = torch.zeros(())
     accuracy = float("nan")
     if routed:
@@ -186,7 +195,7 @@ def train(
     if tc.routing == "kinrt" and labels_path is None:
         raise KinRTError("KinRT routing needs --labels labels.npz from `kinrt-edge cluster`")
     torch.manual_seed(tc.seed)
-    overrides = dict(router_noise_std=tc.router_noise_std, router_temperature=tc.router_temperature)
+    overrides = dict(router_noise_std=tc.router_noise_std, router_temperature=tc.router_temperature, rtc_max_delay=tc.rtc_max_delay)
     if tc.routing == "dense":
         overrides["num_experts"] = 0
     cfg = preset(tc.preset, **overrides)

@@ -116,3 +116,27 @@ PromptFormatName = Literal[PROMPT_FORMATS]  # openpi's prompt layouts (SentenceP
 RouterType = Literal["linear", "mlp"]
 ActionModeName = Literal["delta", "absolute"]
 CanInterface = Literal[tuple(sorted(can.interfaces.VALID_INTERFACES))]  # python-can's, in this install
+
+
+# The chunk-switching options `run` and `eval` share (kinrt_edge/runtime/executor.py).
+def delay_option():
+    return typer.Option(
+        2,
+        min=0,
+        help="Inference delay in control ticks: the next chunk is computed from an observation this many ticks before the "
+        "switch. Sim without pacing (--fast, eval): imposed exactly, so slow hardware is studied deterministically. "
+        "Real time: the start value, then the measured latency's p95 plus a tick.",
+    )
+
+
+def rtc_option():
+    return typer.Option(
+        None,
+        "--rtc/--no-rtc",
+        help="Real-time chunking: the next chunk continues the actions run during the delay (bundles that take them). "
+        "Default: on for a model trained with --rtc-max-delay; --rtc inpaints them into any other.",
+    )
+
+
+def synchronous_option():
+    return typer.Option(False, "--synchronous", help="Hold still at each switch until the next chunk is there.")

@@ -183,3 +183,12 @@ def onnx_matmul_flops(path) -> int:
             out, w = shapes[node.output[0]], shapes[node.input[1]]
             total += 2 * math.prod(out) * math.prod(w[1:])  # each output: Cin/groups * kh * kw multiply-adds
     return total
+
+
+def test_bundle_chunk_times_a_bundle_as_the_robot_runs_it(tiny_bundle, capsys):
+    from kinrt_edge.bench.bundle_chunk import main
+
+    report = main([str(tiny_bundle), "--experts", "1", "--chunks", "2", "--threads", "1"])
+    assert len(report["chunks_ms"]) == 2 and all(c["total"] > 0 for c in report["chunks_ms"])
+    assert report["peak_rss_gib"] >= report["rss_gib"] > 0 and report["load_s"] > 0
+    assert "chunk 1:" in capsys.readouterr().out

@@ -45,13 +45,16 @@ class Output:
 class ReplayChunks:
     """Serves the recorded expert: the chunk that follows the observed state."""
 
-    def __init__(self, states, targets, manifest=None, delay_s=0.0, poison=False, exact=True):
+    def __init__(self, states, targets, manifest=None, delay_s=0.0, poison=False, exact=True, max_delay=0):
         self.states, self.targets, self.exact = states, targets, exact
         self.manifest = manifest or Manifest()
         self.delay_s, self.poison = delay_s, poison
-        self.prompts = []
+        self.max_delay = max_delay  # > 0: takes committed actions, as a bundle with real-time chunking does
+        self.prompts, self.committed = [], []
 
-    def infer(self, images, prompt, state, seed=None):
+    def infer(self, images, prompt, state, seed=None, committed=None):
+        if committed is not None:
+            self.committed.append((len(self.prompts), np.array(committed)))
         assert set(images) == set(self.manifest.camera_names)
         assert all(im.shape == (32, 32, 3) for im in images.values())
         self.prompts.append(prompt)
@@ -64,6 +67,8 @@ class ReplayChunks:
             k = int(np.argmin(np.abs(self.states - state).sum(axis=1)))
         chunk = self.targets[k : k + self.manifest.horizon]
         chunk = np.vstack([chunk, np.repeat(chunk[-1:], self.manifest.horizon - len(chunk), 0)])  # (H, 14)
+        if committed is not None:  # what the robot runs before this chunk takes over is what it starts with
+            np.testing.assert_array_equal(committed, chunk[: len(committed)])
         if self.poison:
             chunk = chunk.copy()
             chunk[5, 3] = np.nan
@@ -91,10 +96,10 @@ def sim():
         yield sim
 
 
-def run(sim, policy, steps, realtime=False, actions=10, lead=2):
+def run(sim, policy, steps, realtime=False, actions=10, lead=2, **options):
     sent = []
     with ChunkExecutor(
-        policy, sim, SafetyLayer(20.0), control_hz=20.0, actions_per_chunk=actions, lead_steps=lead, realtime=realtime
+        policy, sim, SafetyLayer(20.0), control_hz=20.0, actions_per_chunk=actions, lead_steps=lead, realtime=realtime, **options
     ) as executor:
         stats = executor.run_episode(
             "press the button", steps, stop_when=lambda: sim.succeeded, on_step=lambda tick, target: sent.append(target.copy())
@@ -114,11 +119,53 @@ def test_replayed_chunks_reproduce_the_demonstration(demonstration, sim, actions
     assert stats.boundary_sent[0] <= SafetyLayer(20.0).max_step.max()
 
 
+@pytest.mark.parametrize("actions,lead", [(10, 2), (25, 10)])
+def test_the_actions_run_during_the_delay_are_committed_to_the_policy(demonstration, sim, actions, lead):
+    """Real-time chunking: each chunk after the first is asked to continue the `lead` targets still to run."""
+    states, targets = demonstration
+    policy = ReplayChunks(states, targets, max_delay=8)
+    stats, sent = run(sim, policy, len(targets) + 5, actions=actions, lead=lead, rtc=True)
+    assert sim.succeeded
+    np.testing.assert_array_equal(sent, targets[: len(sent)])  # (ReplayChunks checks each commitment too)
+    # every chunk after the first (and one still computing when the task was done) continued the committed actions
+    assert len(policy.committed) == stats.committed_chunks >= stats.chunks - 1 >= 1
+    assert {len(c) for _, c in policy.committed} == {min(lead, 8)}  # capped by the model's maximum delay
+    assert stats.leads == [lead] * stats.committed_chunks
+
+
+@pytest.mark.parametrize("rtc", [False, None], ids=["off", "default-for-an-inpainting-bundle"])
+def test_without_rtc_nothing_is_committed(demonstration, sim, rtc):
+    states, targets = demonstration
+    policy = ReplayChunks(states, targets, max_delay=8)
+    stats, _ = run(sim, policy, 40, rtc=rtc)
+    assert policy.committed == [] and stats.committed_chunks == 0
+
+
+def test_a_synchronous_robot_holds_still_for_the_imposed_delay(demonstration, sim):
+    states, targets = demonstration
+    policy = ReplayChunks(states, targets, exact=False)
+    stats, sent = run(sim, policy, 60, actions=10, lead=4, synchronous=True)
+    assert stats.waited_steps == 4 * (stats.chunks - 1) and stats.late_steps == 0
+    np.testing.assert_array_equal(sent[:10], targets[:10])
+    held = sent[10:14]
+    assert np.all(held == sent[9]) and not np.all(sent[14] == sent[9])  # 4 ticks still, then the next chunk
+    assert set(stats.leads) == {0}  # observed at the switch: nothing runs during the delay
+
+
+def test_in_real_time_the_delay_follows_the_measured_latency(demonstration, sim):
+    states, targets = demonstration
+    policy = ReplayChunks(states, targets, delay_s=0.2, exact=False, max_delay=49)  # 4 ticks at 20 Hz
+    stats, _ = run(sim, policy, 80, realtime=True, actions=20, lead=1, rtc=True)
+    # from the first chunk on (its own inference is measured too): p95 of ~200 ms (4 ticks, rounded up) + a tick
+    assert stats.leads and all(5 <= lead <= 7 for lead in stats.leads)
+    assert stats.summary()["lead_steps"]["p95"] >= 5
+
+
 def test_a_late_policy_is_joined_at_the_right_index(demonstration, sim):
     """Inference slower than the lead: the robot runs on the old chunk's tail, then joins the new one in step."""
     states, targets = demonstration
-    policy = ReplayChunks(states, targets, delay_s=0.25)  # 5 ticks at 20 Hz, lead is 2
-    stats, sent = run(sim, policy, 45, realtime=True)
+    policy = ReplayChunks(states, targets, delay_s=0.25)  # 5 ticks at 20 Hz, lead is 2 (and stays: not adapted)
+    stats, sent = run(sim, policy, 45, realtime=True, adapt_lead=False)
     assert stats.late_switches >= 1 and stats.late_steps >= 1
     np.testing.assert_array_equal(sent, targets[: len(sent)])
     summary = stats.summary()
@@ -128,7 +175,7 @@ def test_a_late_policy_is_joined_at_the_right_index(demonstration, sim):
 def test_a_starved_loop_holds_the_last_target(demonstration, sim):
     states, targets = demonstration
     policy = ReplayChunks(states, targets, manifest=Manifest(horizon=13), delay_s=0.5, exact=False)
-    stats, sent = run(sim, policy, 30, realtime=True)
+    stats, sent = run(sim, policy, 30, realtime=True, adapt_lead=False)
     assert stats.starved_steps >= 1
     held = np.flatnonzero(np.all(np.diff(sent, axis=0) == 0, axis=1))
     assert len(held) >= stats.starved_steps

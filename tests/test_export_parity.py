@@ -12,6 +12,7 @@ import torch
 from export.checkpoint import load_checkpoint, random_checkpoint
 from export.exporter import FP32_TOLERANCE, export_bundle, to_ir
 from export.graphs import ExpertGraph, FoldedFFN, unfolded_reference
+from export.parity import parity_samples
 from kinrt_edge.core.errors import ExportError
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import Policy
@@ -90,30 +91,37 @@ def test_folded_ffn_equals_unfolded_moe():
             assert torch.allclose(folded, ref, atol=1e-5), float((folded - ref).abs().max())
 
 
-def test_graph_denoising_equals_torch_euler_loop_step_by_step():
-    ckpt = random_checkpoint("tiny", seed=5)
+@pytest.mark.parametrize(
+    "rtc_max_delay, delay",
+    [(0, 0), (0, 7), (5, 0), (5, 3)],
+    ids=["plain", "inpainting", "prefix-conditioned-nothing-committed", "prefix-conditioned"],
+)
+def test_graph_denoising_equals_torch_euler_loop_step_by_step(rtc_max_delay, delay):
+    ckpt = random_checkpoint("tiny", seed=5, rtc_max_delay=rtc_max_delay)
     model, steps = ckpt.model, 4
-    policy_inputs = __import__("export.parity", fromlist=["parity_samples"]).parity_samples(ckpt, 1, seed=9)[0]
-    obs = policy_inputs.torch_obs()
+    sample = parity_samples(ckpt, 1, seed=9)[0]
+    sample.delay = delay
+    obs = sample.torch_obs()
     with torch.no_grad():
         k, v, mask, _ = model.prefix(**obs)
     graph = ExpertGraph(model, expert=2, steps=steps, trajectory=True).eval()
-    noise = torch.from_numpy(policy_inputs.noise)
-    onnx_model = to_ir(
-        graph, (noise, k[:, 0], v[:, 0], mask[0]), ["noise", "prefix_k", "prefix_v", "prefix_mask"], ["actions", "trajectory"]
-    )
+    feed = sample.expert_feed(k[:, 0].numpy(), v[:, 0].numpy(), mask[0].numpy())
+    onnx_model = to_ir(graph, tuple(torch.from_numpy(x) for x in feed.values()), list(feed), ["actions", "trajectory"])
     import onnx_ir as ir
 
     session = ort.InferenceSession(ir.to_proto(onnx_model).SerializeToString(), providers=["CPUExecutionProvider"])
-    _, trajectory = session.run(
-        None, {"noise": noise.numpy(), "prefix_k": k[:, 0].numpy(), "prefix_v": v[:, 0].numpy(), "prefix_mask": mask[0].numpy()}
-    )
-    ref, _ = model.sample_actions(obs, noise[None], steps, force_expert=2, trajectory=True)
-    assert trajectory.shape == (steps + 1, *noise.shape)
+    _, trajectory = session.run(None, feed)
+    noise = torch.from_numpy(sample.noise)[None]
+    ref, _ = model.sample_actions(obs, noise, steps, force_expert=2, trajectory=True, **sample.torch_rtc())
+    assert trajectory.shape == (steps + 1, *sample.noise.shape)
     for i in range(steps + 1):
         err = float(np.abs(trajectory[i] - ref[0, i].numpy()).max())
         assert err < FP32_TOLERANCE, f"step {i}: {err}"
     assert np.abs(trajectory[-1] - trajectory[0]).max() > 0.1  # the loop really moved
+    np.testing.assert_array_equal(trajectory[-1][:delay], sample.action_prefix[:delay])  # the committed actions, exactly
+    if delay:  # and what follows them is not the chunk that nothing committed gives
+        plain, _ = model.sample_actions(obs, noise, steps, force_expert=2)
+        assert np.abs(trajectory[-1][delay:] - plain[0, delay:].numpy()).max() > 1e-3
 
 
 def test_top_k_above_one_is_refused(tmp_path):
@@ -146,3 +154,15 @@ def test_prompt_too_long_is_a_clear_error(tiny_bundle):
     policy = Policy.load(tiny_bundle)
     with pytest.raises(ObservationError, match="tokens"):
         policy.infer({"base_0_rgb": np.zeros((8, 8, 3), np.uint8)}, "x" * 500, np.zeros(14))
+
+
+def test_release_empties_the_torch_weights_once_parity_has_its_references(tmp_path):
+    """`release_model`: the export frees the torch model before ONNX Runtime loads the graphs (a full-size model and
+    its graphs would not fit together), and parity still passes, from references computed before."""
+    ckpt = random_checkpoint("tiny", seed=3)
+    kept = random_checkpoint("tiny", seed=3)
+    manifest = export_bundle(ckpt, tmp_path / "b", steps=2, parity_count=2, release_model=True)
+    assert manifest.parity["end_to_end_max_abs_err"] <= FP32_TOLERANCE
+    assert all(p.numel() == 0 for p in ckpt.model.parameters())  # emptied in place: whoever held them, nothing is left
+    export_bundle(kept, tmp_path / "c", steps=2, parity_count=2)
+    assert all(p.numel() > 0 for p in kept.model.parameters())  # not asked: a caller's model stays usable

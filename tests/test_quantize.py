@@ -80,6 +80,9 @@ def test_prepare_rewrites_are_exact(tiny_bundle, tmp_path):
     before, after = (ort.InferenceSession(str(p)) for p in (src, tmp_path / "prepared.onnx"))
     feed = {}
     for i in before.get_inputs():
+        if i.type == "tensor(int64)":  # the delay: a few actions committed
+            feed[i.name] = np.asarray(3, np.int64)
+            continue
         feed[i.name] = np.ones(i.shape, bool) if i.type == "tensor(bool)" else rng.standard_normal(i.shape).astype(np.float32)
     np.testing.assert_allclose(after.run(None, feed)[0], before.run(None, feed)[0], atol=1e-5)
 

@@ -188,3 +188,29 @@ def test_checkpoint_holds_the_ema_of_the_weights_and_training_itself_is_unchange
         torch.testing.assert_close(ema.model.state_dict()[name], 0.25 * w1[name] + 0.75 * w)
         changed += not torch.equal(w1[name], w)
     assert changed > 0
+
+
+def test_rtc_training_leaves_the_committed_actions_out_of_the_loss(dataset):
+    model = random_checkpoint("tiny", seed=0, rtc_max_delay=8).model.train()
+    data = load_training_data(dataset, dataset / "labels.npz", model.cfg, model.cfg.horizon)
+    obs, actions = make_batch(data, np.arange(4))
+    gen = torch.Generator().manual_seed(1)
+    noise, t = torch.randn(actions.shape, generator=gen), torch.full((4,), 0.7)
+    delay = torch.tensor([0, 3, 8, 5])
+    loss = lambda n, d=delay: model.loss(obs, actions, n, t, delay=d)[0].item()  # noqa: E731
+    other = noise.clone()
+    for b, d in enumerate(delay):  # new noise where the actions are committed: they sit clean at time 0, unscored
+        other[b, :d] = torch.randn((int(d), actions.shape[-1]), generator=gen)
+    assert loss(other) == pytest.approx(loss(noise), abs=1e-7)
+    assert loss(other, None) != pytest.approx(loss(noise, None), abs=1e-4)  # without RTC the same noise counts
+
+
+def test_an_rtc_trained_model_exports_prefix_conditioned_graphs(dataset, tmp_path):
+    from export.exporter import export_bundle
+
+    ckpt = train(dataset, dataset / "labels.npz", tmp_path / "r.pt", TrainConfig(preset="tiny", steps=2, batch_size=2, rtc_max_delay=6))
+    assert ckpt.config.rtc_max_delay == 6
+    manifest = export_bundle(tmp_path / "r.pt", tmp_path / "bundle", steps=2, parity_count=3)
+    assert manifest.rtc == {"method": "prefix_conditioning", "max_delay": 6}
+    assert read_manifest(tmp_path / "bundle").config.rtc_max_delay == 6
+    validate(json.loads((tmp_path / "bundle" / "manifest.json").read_text()))

@@ -11,7 +11,7 @@ import onnxruntime as ort
 
 from export.quantize import prepare_for_quantization
 from export.studies.timing import Inputs, interleaved, open_session
-from kinrt_edge.core.graph_io import EXPERT_INPUTS
+from kinrt_edge.core.graph_io import CACHE_INPUTS
 
 
 def study_ffn(threads: int, rounds: int, inputs: Inputs, **_) -> dict:
@@ -48,7 +48,7 @@ def study_unrolled(threads: int, rounds: int, inputs: Inputs, checkpoint: Path |
         step = open_session(step_path, threads)
         unrolled = inputs.policy.experts[0]
         feed = inputs.expert_feed
-        shared = {k: feed[k] for k in EXPERT_INPUTS[1:]}  # the prefix K/V and mask: the same for every step
+        shared = {k: feed[k] for k in CACHE_INPUTS}  # the prefix K/V and mask: the same for every step
 
         def per_call():  # numpy in, numpy out, every step
             x = feed["noise"]

@@ -10,7 +10,7 @@ import numpy as np
 import onnxruntime as ort
 
 from export.studies.timing import LEVELS, Inputs, interleaved, open_session
-from kinrt_edge.core.graph_io import EXPERT_INPUTS, EXPERT_OUTPUTS, PREFIX_OUTPUTS
+from kinrt_edge.core.graph_io import CACHE_INPUTS, EXPERT_OUTPUTS, PREFIX_OUTPUTS, RTC_INPUTS, expert_feed
 from kinrt_edge.runtime.policy import session_options
 
 
@@ -80,7 +80,7 @@ def study_io_binding(rounds: int, inputs: Inputs, **_) -> dict:
 
     def plain():
         k, v, mask, _, _ = prefix.run(list(PREFIX_OUTPUTS), feed)
-        return expert.run(list(EXPERT_OUTPUTS), dict(zip(EXPERT_INPUTS, (noise, k, v, mask))))[0]
+        return expert.run(list(EXPERT_OUTPUTS), expert_feed(noise, k, v, mask))[0]
 
     def bound():
         pb.clear_binding_inputs()
@@ -91,8 +91,10 @@ def study_io_binding(rounds: int, inputs: Inputs, **_) -> dict:
         prefix.run_with_iobinding(pb)
         outs = dict(zip(PREFIX_OUTPUTS, pb.get_outputs()))
         eb.bind_ortvalue_input("noise", noise_value)
-        for name in EXPERT_INPUTS[1:]:
+        for name in CACHE_INPUTS:
             eb.bind_ortvalue_input(name, outs[name])
+        for name in RTC_INPUTS:  # nothing committed
+            eb.bind_cpu_input(name, inputs.expert_feed[name])
         eb.bind_ortvalue_output(EXPERT_OUTPUTS[0], out_value)
         expert.run_with_iobinding(eb)
         return out_value.numpy()

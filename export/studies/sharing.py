@@ -21,7 +21,7 @@ from export.quantize import prepare_for_quantization
 from export.studies.timing import Inputs, interleaved, open_session
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.bench.probe import peak_rss_mb
-from kinrt_edge.core.graph_io import EXPERT_INPUTS, PREFIX_OUTPUTS
+from kinrt_edge.core.graph_io import PREFIX_OUTPUTS, expert_feed
 from kinrt_edge.core.manifest import Manifest
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import session_options
@@ -113,7 +113,7 @@ def rss_probe(bundle: Path, variant: str, experts: str, threads: int, separate_d
         for _ in range(2):  # ORT allocates a session's planned memory pattern on its second run
             k, v, mask, _, _ = prefix.run(list(PREFIX_OUTPUTS), feed)
             t = time.perf_counter()
-            s.run(None, dict(zip(EXPERT_INPUTS, (noise, k, v, mask))))
+            s.run(None, expert_feed(noise, k, v, mask))
             times.append((time.perf_counter() - t) * 1e3)
     return {"peak_rss_mb": peak_rss_mb(), "expert_run_ms": times, "shared_tensors": len(shared)}
 

@@ -17,9 +17,9 @@ from export.checkpoint import load_checkpoint
 from export.exporter import to_ir
 from export.graphs import FoldedFFN
 from export.model import KinRTPolicy
-from kinrt_edge.core.graph_io import EXPERT_INPUTS
+from kinrt_edge.core.graph_io import CACHE_INPUTS
 
-STEP_INPUTS = ["x", *EXPERT_INPUTS[1:], "layer_mods", "final_mods"]  # x: the noise at step 0, then each step's output
+STEP_INPUTS = ["x", *CACHE_INPUTS, "layer_mods", "final_mods"]  # x: the noise at step 0, then each step's output
 
 
 class StepGraph(nn.Module):

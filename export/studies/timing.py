@@ -10,7 +10,7 @@ import onnxruntime as ort
 
 from kinrt_edge.bench import stats
 from kinrt_edge.bench.observations import observation
-from kinrt_edge.core.graph_io import EXPERT_INPUTS, PREFIX_OUTPUTS
+from kinrt_edge.core.graph_io import CACHE_INPUTS, PREFIX_OUTPUTS, expert_feed
 from kinrt_edge.runtime.policy import Policy, session_options
 
 LEVELS = {
@@ -49,7 +49,7 @@ class Inputs:
         self.obs = o
         self.prefix_feed = self.policy.prefix_inputs(o.images, o.prompt, o.state)
         prefix_out = dict(zip(PREFIX_OUTPUTS, self.policy.prefix.run(list(PREFIX_OUTPUTS), self.prefix_feed)))
-        self.expert_feed = {"noise": self.policy.noise(o.seed), **{name: prefix_out[name] for name in EXPERT_INPUTS[1:]}}
+        self.expert_feed = expert_feed(self.policy.noise(o.seed), *(prefix_out[name] for name in CACHE_INPUTS))
         self.prefix_path = m.path(m.prefix.file)
         self.expert_path = m.path(m.experts[0].file)  # expert 0 stands for all: the graphs differ only in weights
 

@@ -61,6 +61,10 @@ class KinRTConfig:
     # action_time_mlp, plain RMSNorm; state_mode="linear")
     architecture: str = "pi05"
 
+    # --- training-time real-time chunking (arXiv 2512.05964): trained with the first d <= rtc_max_delay actions of a
+    # chunk given clean, at flow time 0, and left out of the loss; 0 = not trained that way (inpainting at run time)
+    rtc_max_delay: int = 0
+
     def __post_init__(self):
         checks = {
             "router_type": self.router_type in ("linear", "mlp"),
@@ -74,6 +78,7 @@ class KinRTConfig:
             "head_dim even (RoPE)": self.head_dim % 2 == 0,
             "architecture": self.architecture in ("pi05", "pi0"),
             "pi0 takes state_mode linear": self.architecture == "pi05" or self.state_mode == "linear",
+            "0 <= rtc_max_delay < horizon": 0 <= self.rtc_max_delay < self.horizon,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -123,7 +128,7 @@ class KinRTConfig:
 
 # Fields added after bundles and checkpoints were first written: omitted from to_dict at their default, so the
 # manifests, checkpoints and sealed contract digests written before they existed stay what they were.
-ADDED_FIELDS = {"architecture": "pi05"}
+ADDED_FIELDS = {"architecture": "pi05", "rtc_max_delay": 0}
 
 ROUTINGS = ("kinrt", "implicit", "dense")  # how `kinrt-edge train` trains the router: supervised, implicitly, or no experts
 

@@ -63,7 +63,8 @@ REQUIRED = (
 )
 # Keys a manifest may lack: a bundle exported before the key existed. Absent reads as None, which says "unknown", not a
 # guessed value, so the format version stays (and an older kinrt-edge still reads a newer bundle).
-OPTIONAL = ("task_prompts",)
+OPTIONAL = ("task_prompts", "rtc")
+RTC_METHODS = ("prefix_conditioning", "inpainting")  # trained with training-time RTC, or inpainted in the graph
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,9 @@ class Manifest:
     checkpoint_extra: dict = field(default_factory=dict)
     # the prompt each sim task was trained with (task name -> prompt); None: unknown (an imported or random checkpoint)
     task_prompts: dict[str, str] | None = None
+    # real-time chunking in the expert graphs: {"method": one of RTC_METHODS, "max_delay": committed actions at most};
+    # None: a bundle exported before it (its graphs take no action prefix)
+    rtc: dict | None = None
     created: str = ""
     files: dict[str, FileEntry] = field(default_factory=dict)  # filled in by write_manifest
     root: Path | None = field(default=None, compare=False)  # the folder it was read from (not serialized)
@@ -123,7 +127,7 @@ class Manifest:
 
     def contract_digest(self) -> str:
         return contract_digest(
-            self.config, self.steps, self.joint_names, self.delta_mask, self.state_stats, self.action_stats, self.tokenizer
+            self.config, self.steps, self.joint_names, self.delta_mask, self.state_stats, self.action_stats, self.tokenizer, self.rtc
         )
 
     def transform(self) -> ObservationTransform:
@@ -154,6 +158,8 @@ class Manifest:
             "fidelity": self.fidelity,
             "checkpoint_extra": self.checkpoint_extra,
             "task_prompts": self.task_prompts,
+            # left out when absent: a bundle from before real-time chunking reads and writes as it was
+            **({} if self.rtc is None else {"rtc": self.rtc}),
             "files": {name: dataclasses.asdict(entry) for name, entry in sorted(self.files.items())},
         }
 
@@ -196,6 +202,7 @@ class Manifest:
                 fidelity=data["fidelity"],
                 checkpoint_extra=dict(data["checkpoint_extra"]),
                 task_prompts=_task_prompts(data.get("task_prompts")),
+                rtc=None if data.get("rtc") is None else {"method": str(data["rtc"]["method"]), "max_delay": int(data["rtc"]["max_delay"])},
                 created=str(data["created"]),
                 files={_bare(name): FileEntry(str(e["sha256"]), int(e["bytes"])) for name, e in data["files"].items()},
                 root=root,
@@ -260,11 +267,25 @@ class Manifest:
             problems += [f"norm_stats.{what}.{p}" for p in stats.problems(self.robot_dim)]
         if not problems:  # shapes follow from the config, so only a sane config is worth comparing against
             problems += self._io_problems()
+        problems += self._rtc_problems()
         if problems:
             raise BundleError(f"{where}: {'; '.join(problems)}; re-export the bundle")
 
+    def _rtc_problems(self) -> list[str]:
+        if self.rtc is None:
+            return []
+        method, max_delay, cfg = self.rtc["method"], self.rtc["max_delay"], self.config
+        if method not in RTC_METHODS:
+            return [f"rtc.method {method!r} is not one of {', '.join(RTC_METHODS)}"]
+        if not 0 <= max_delay < cfg.horizon:
+            return [f"rtc.max_delay {max_delay} is not in 0..{cfg.horizon - 1} (config.horizon {cfg.horizon})"]
+        trained = "prefix_conditioning" if cfg.rtc_max_delay else "inpainting"
+        if method != trained or (cfg.rtc_max_delay and max_delay != cfg.rtc_max_delay):
+            return [f"rtc {self.rtc} does not fit config.rtc_max_delay {cfg.rtc_max_delay} (the model was trained for {trained})"]
+        return []
+
     def _io_problems(self) -> list[str]:
-        want = expected_io(self.config)
+        want = expected_io(self.config, rtc=self.rtc is not None)
         routes = max(self.config.num_experts, 1)
         problems = [] if len(self.experts) == routes else [f"{len(self.experts)} expert graphs for {routes} experts (config.num_experts)"]
         graphs = [("prefix", self.prefix, self.prefix.file)] + [("expert", g, g.file) for g in self.experts]
@@ -285,8 +306,10 @@ def contract_digest(
     state_stats: NormStats,
     action_stats: NormStats,
     tokenizer: Tokenizer | PaliGemmaTokenizer,
+    rtc: dict | None = None,
 ) -> str:
-    """sha256 of what the graphs were exported for: config, steps, joint order, delta mask, norm stats, tokenizer.
+    """sha256 of what the graphs were exported for: config, steps, joint order, delta mask, norm stats, tokenizer
+    (and the real-time chunking the expert graphs do, for bundles since: absent before, so their digests stay).
 
     The export writes it into the prefix graph's metadata (under CONTRACT_KEY), and the graph files are hashed in the
     manifest, so a manifest edited after export (cameras swapped, a rate or a statistic changed) no longer matches
@@ -300,6 +323,8 @@ def contract_digest(
         "action_stats": action_stats.to_dict(),
         "tokenizer": tokenizer.spec(),
     }
+    if rtc is not None:
+        body["rtc"] = dict(rtc)
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 

@@ -4,8 +4,8 @@ against it; `Manifest.from_dict` is the runtime's own check (the edge install ha
 
 from __future__ import annotations
 
-from kinrt_edge.core.graph_io import DTYPES, EXPERT_INPUTS, EXPERT_OUTPUTS, PREFIX_INPUTS, PREFIX_OUTPUTS, STATE_INPUT
-from kinrt_edge.core.manifest import FORMAT_VERSION, KIND, QUANTIZATIONS, REQUIRED
+from kinrt_edge.core.graph_io import DTYPES, EXPERT_INPUTS, EXPERT_OUTPUTS, LEGACY_EXPERT_INPUTS, PREFIX_INPUTS, PREFIX_OUTPUTS, STATE_INPUT
+from kinrt_edge.core.manifest import FORMAT_VERSION, KIND, QUANTIZATIONS, REQUIRED, RTC_METHODS
 from kinrt_edge.core.paligemma_tokenizer import FORMATS as PALIGEMMA_FORMATS
 from kinrt_edge.core.paligemma_tokenizer import TYPE as PALIGEMMA_TYPE
 from kinrt_edge.core.tokenizer import TYPE as WORD_TYPE
@@ -108,7 +108,11 @@ SCHEMA = {
                         _graph([*PREFIX_INPUTS, STATE_INPUT], list(PREFIX_OUTPUTS)),
                     ]
                 },
-                "experts": {"type": "array", "minItems": 1, "items": _graph(list(EXPERT_INPUTS), list(EXPERT_OUTPUTS))},
+                "experts": {
+                    "type": "array",
+                    "minItems": 1,
+                    "items": {"oneOf": [_graph(list(names), list(EXPERT_OUTPUTS)) for names in (EXPERT_INPUTS, LEGACY_EXPERT_INPUTS)]},
+                },
             },
         },
         "weight_sharing": {"type": "object"},
@@ -122,6 +126,12 @@ SCHEMA = {
             "type": ["object", "null"],
             "propertyNames": {"minLength": 1},
             "additionalProperties": {"type": "string", "pattern": r"\S"},
+        },
+        "rtc": {
+            "type": ["object", "null"],
+            "required": ["method", "max_delay"],
+            "additionalProperties": False,
+            "properties": {"method": {"enum": list(RTC_METHODS)}, "max_delay": {"type": "integer", "minimum": 0}},
         },
         "files": {
             "type": "object",

@@ -49,7 +49,9 @@ class RobotRunOptions:
     max_steps: int | None = None
     control_hz: float | None = None  # default: the bundle's rate
     actions_per_chunk: int = 25
-    lead_steps: int = 2
+    lead_steps: int = 2  # the inference delay planned for, in ticks (sim: imposed; robot: the start of a measured estimate)
+    rtc: bool | None = None  # commit the actions run during the delay (None: if the model was trained for it)
+    synchronous: bool = False  # hold still at each switch until the next chunk is there
     threads: int | None = None
     motors: Path | None = None  # motor table (default: the shipped one)
     can_interface: str = "socketcan"
@@ -180,6 +182,8 @@ def run_robot(bundle: Path | None, options: RobotRunOptions, console: Console | 
             control_hz=control_hz,
             actions_per_chunk=options.actions_per_chunk,
             lead_steps=options.lead_steps,
+            rtc=options.rtc,
+            synchronous=options.synchronous,
             realtime=True,
         ) as executor:
             for episode in range(options.episodes):

@@ -17,6 +17,18 @@ against the command that will really precede the new chunk (the current
 chunk's action A-1 and the speed into it), so the boundary is checked for
 position, velocity and acceleration like any other step.
 
+**Real-time chunking** (``rtc``, for bundles whose graphs take it): the L
+actions that run between the observation and the switch are committed, so
+the executor hands them to the policy, which makes them the new chunk's
+first L actions and continues them (in-graph inpainting, or the model's own
+prefix conditioning): the chunk it switches to starts where the robot is
+going, not where an unconditioned sample happens to start. L is the
+inference delay in ticks: fixed (``lead_steps``, what the sim imposes), or on
+the robot the p95 of the measured latency plus a tick (``adapt_lead``),
+capped by the model's maximum delay. ``synchronous``: the robot instead holds
+still at the switch until the next chunk is there (L ticks in the sim) and
+runs it from its first action.
+
 If the policy is late (``realtime``, inference longer than L ticks), the
 robot goes on with the current chunk's remaining actions (H > A + L leaves
 some); the new chunk is then re-checked from the actual last command and
@@ -80,9 +92,11 @@ class Safety(Protocol):
 
 class PolicyLike(Protocol):
     manifest: Any  # .joint_names .camera_names .horizon .action_dim .control_hz .image_size
+    max_delay: int  # committed actions infer() takes (real-time chunking); 0 or absent: none
 
-    def infer(self, images: dict[str, np.ndarray], prompt: str, state: np.ndarray, seed: int | None = None) -> Any:
-        """-> object with .actions (H, D) absolute targets, .expert, .router_probs, .timings_ms"""
+    def infer(self, images: dict[str, np.ndarray], prompt: str, state: np.ndarray, seed: int | None = None, **committed) -> Any:
+        """-> object with .actions (H, D) absolute targets, .expert, .router_probs, .timings_ms; ``committed=`` (d, D)
+        absolute targets the robot runs before the chunk takes over, when max_delay >= d > 0"""
 
 
 def check_policy_fits(manifest, robot: Robot, control_hz: float, actions_per_chunk: int, lead_steps: int) -> None:
@@ -105,7 +119,7 @@ def check_policy_fits(manifest, robot: Robot, control_hz: float, actions_per_chu
             f"the policy was trained for {manifest.control_hz:g} Hz control but the loop "
             f"runs at {control_hz:g} Hz; use --control-hz {manifest.control_hz:g}"
         )
-    if not 0 <= lead_steps < actions_per_chunk or actions_per_chunk + lead_steps > manifest.horizon:
+    if not 0 <= lead_steps < actions_per_chunk or actions_per_chunk + lead_steps > manifest.horizon:  # s > d
         raise RobotMismatchError(
             f"{actions_per_chunk} actions per chunk with {lead_steps} lead steps do not fit "
             f"the policy's horizon of {manifest.horizon}: need 0 <= lead < actions per chunk "
@@ -135,11 +149,15 @@ class EpisodeStats:
     late_switches: int = 0  # chunk switches that waited past their tick
     late_steps: int = 0  # ticks run on the previous chunk's tail while the policy was late
     starved_steps: int = 0  # ticks that held the last target: no action left at all
+    waited_steps: int = 0  # synchronous: ticks held still at a switch while the next chunk was computed
+    committed_chunks: int = 0  # chunks computed with the actions committed before their switch (real-time chunking)
+    leads: list[int] = field(default_factory=list)  # the inference delay (ticks) each chunk after the first was planned with
     masked_camera_frames: int = 0  # camera frames missing (stale or stalled) and masked out of an observation
     interventions: Counter = field(default_factory=Counter)
     experts: Counter = field(default_factory=Counter)
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
     send_times: list[float] = field(default_factory=list)
+    accelerations: list[float] = field(default_factory=list)  # per tick: the largest |second difference| of the targets sent
     boundary_raw: tuple[float, str] = (0.0, "")  # largest policy-requested jump at a chunk boundary, joint
     boundary_sent: tuple[float, str] = (0.0, "")  # the same after the safety layer
 
@@ -159,6 +177,12 @@ class EpisodeStats:
             "late_switches": self.late_switches,
             "late_steps": self.late_steps,
             "starved_steps": self.starved_steps,
+            "waited_steps": self.waited_steps,
+            "committed_chunks": self.committed_chunks,
+            "lead_steps": percentiles(self.leads, (50, 95)),
+            "acceleration": None
+            if not self.accelerations
+            else {"p99": float(np.percentile(self.accelerations, 99)), "max": float(max(self.accelerations))},
             "masked_camera_frames": self.masked_camera_frames,
             "interventions": dict(sorted(self.interventions.items())),
             "experts": {str(k): v for k, v in sorted(self.experts.items())},
@@ -195,7 +219,15 @@ class ChunkExecutor:
     ``realtime``: pace ticks with the wall clock (always, on hardware). While it
     runs, Python's thread switch interval is lowered to 1 ms so the control
     thread wakes on time while the worker runs Python code (the safety layer).
+    ``lead_steps``: the inference delay planned for, in ticks (see the module
+    docstring); ``adapt_lead`` (default: on in real time) re-estimates it from
+    the measured latency after every chunk. ``rtc``: commit the actions of
+    that delay to the policy when its bundle takes them (default: when its
+    model was trained with prefix conditioning). ``synchronous``: hold still
+    while the next chunk is computed.
     """
+
+    LATENCY_WINDOW = 20  # chunks whose latency the adaptive delay looks at
 
     def __init__(
         self,
@@ -207,6 +239,9 @@ class ChunkExecutor:
         actions_per_chunk: int = 25,
         lead_steps: int = 2,
         realtime: bool = True,
+        rtc: bool | None = None,
+        synchronous: bool = False,
+        adapt_lead: bool | None = None,
     ):
         check_policy_fits(policy.manifest, robot, control_hz, actions_per_chunk, lead_steps)
         if abs(safety.dt * control_hz - 1.0) > 1e-9:
@@ -220,16 +255,23 @@ class ChunkExecutor:
         self.actions_per_chunk = actions_per_chunk
         self.lead_steps = lead_steps
         self.realtime = realtime
+        if rtc is None:  # on for a model trained with prefix conditioning; inpainting is asked for (--rtc)
+            rtc = (getattr(policy.manifest, "rtc", None) or {}).get("method") == "prefix_conditioning"
+        self.max_delay = int(getattr(policy, "max_delay", 0)) if rtc else 0  # 0: nothing committed
+        self.synchronous = synchronous
+        self.adapt_lead = realtime and not synchronous if adapt_lead is None else adapt_lead
+        self._latencies_ms: list[float] = []
         self._cameras = tuple(policy.manifest.camera_names)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-policy")
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(0.001)
 
     # ------------------------------------------------------------------ worker side
-    def _plan(self, images, state, prompt: str, seed: int | None, skip: int, start, start_velocity) -> _Plan:
+    def _plan(self, images, state, prompt: str, seed: int | None, skip: int, start, start_velocity, committed=None) -> _Plan:
         """Policy then safety, for a chunk that will follow the command ``start`` (runs in the worker)."""
         t0 = time.perf_counter()
-        out = self.policy.infer(images, prompt, state, seed=seed)
+        extra = {} if committed is None else {"committed": committed}
+        out = self.policy.infer(images, prompt, state, seed=seed, **extra)
         timings = {stage: float(ms) for stage, ms in out.timings_ms.items()}
         timings["infer"] = (time.perf_counter() - t0) * 1e3
         raw = np.asarray(out.actions, dtype=np.float64)
@@ -251,6 +293,18 @@ class ChunkExecutor:
         # A stale or stalled camera is left out and masked by the policy rather than stalling the loop.
         stats.masked_camera_frames += len(self._cameras) - len(frames)
         return frames, state
+
+    def _next_lead(self, plan: _Plan) -> None:
+        """The delay the next chunk is planned with: the p95 of the measured latency (policy + safety) plus a tick,
+        in ticks, at most what the model takes committed and what the chunk leaves (s > d, s + d <= H)."""
+        if not self.adapt_lead:
+            return
+        self._latencies_ms = [*self._latencies_ms, plan.timings_ms["infer"] + plan.timings_ms["safety"]][-self.LATENCY_WINDOW :]
+        ticks = int(np.ceil(np.percentile(self._latencies_ms, 95) / (1e3 * self.dt))) + 1
+        cap = min(self.actions_per_chunk - 1, self.policy.manifest.horizon - self.actions_per_chunk)
+        if self.max_delay:
+            cap = min(cap, self.max_delay)
+        self.lead_steps = max(1, min(ticks, cap))
 
     def run_episode(
         self,
@@ -279,9 +333,10 @@ class ChunkExecutor:
         for tick in range(max_steps):
             if pending is not None and index >= switch_at:
                 future, observed, checked_at = pending
-                if not self.realtime or future.done():
+                if self._ready(future, tick - observed - 1):
                     pending = None
-                    offset = tick - observed - 1  # raw[0] was meant for the tick right after the observation
+                    # raw[0] was meant for the tick right after the observation; a synchronous robot held still since
+                    offset = 0 if self.synchronous else tick - observed - 1
                     new = future.result()
                     if offset != checked_at:  # joined later than planned: check from what was really sent
                         stats.late_switches += 1
@@ -290,9 +345,13 @@ class ChunkExecutor:
                         plan, index = new, 0
                         self._start_chunk(plan, last_sent, stats)
                         switch_at = min(self.actions_per_chunk, len(plan.safe.targets))
+                elif self.synchronous:
+                    stats.waited_steps += 1
                 else:
                     stats.late_steps += 1
-            if index < len(plan.safe.targets):
+            if pending is not None and self.synchronous and index >= switch_at:
+                target = last_sent  # the robot waits for its next chunk
+            elif index < len(plan.safe.targets):
                 target = plan.safe.targets[index]
                 index += 1
             else:
@@ -300,23 +359,15 @@ class ChunkExecutor:
                 stats.starved_steps += 1
             self.robot.send_targets(target)
             stats.send_times.append(time.perf_counter())
+            stats.accelerations.append(float(np.abs(target - last_sent - last_step).max()) if stats.steps else 0.0)
             last_step, last_sent = target - last_sent, target.copy()
             stats.steps += 1
             if on_step is not None:
                 on_step(tick, target)
             if stop_when is not None and stop_when():
                 break
-            if pending is None and index >= switch_at - self.lead_steps:
-                images, state = self._observe(stats)
-                ahead = switch_at - index  # ticks still to run on this chunk before the switch
-                if ahead > 0:  # what will precede the next chunk: target switch_at-1 and the speed into it
-                    targets = plan.safe.targets
-                    boundary = targets[switch_at - 1]
-                    speed = (boundary - (targets[switch_at - 2] if switch_at >= 2 else last_sent)) / self.dt
-                else:
-                    ahead, boundary, speed = 0, last_sent, last_step / self.dt
-                future = self._pool.submit(self._plan, images, state, prompt, chunk_seed(stats.chunks), ahead, boundary, speed)
-                pending = (future, tick, ahead)
+            if pending is None and index >= switch_at - (0 if self.synchronous else self.lead_steps):
+                pending = self._submit_next(plan, index, switch_at, prompt, chunk_seed(stats.chunks), last_sent, last_step, tick, stats)
             if self.realtime:
                 delay = clock + (tick + 1) * self.dt - time.perf_counter()
                 if delay > 0:
@@ -324,6 +375,32 @@ class ChunkExecutor:
         if pending is not None:
             pending[0].result()  # let the worker finish before the next episode resets the robot
         return stats
+
+    def _ready(self, future: Future, elapsed: int) -> bool:
+        """Whether the next chunk takes over now: in real time when it is there; in the unpaced sim after the
+        imposed delay (synchronous: the robot holds still that long), waiting for the worker if need be."""
+        if self.realtime:
+            return future.done()
+        return not self.synchronous or elapsed >= self.lead_steps
+
+    def _submit_next(self, plan, index, switch_at, prompt, seed, last_sent, last_step, tick, stats) -> tuple[Future, int, int]:
+        """Observe and hand the next chunk to the worker, to follow what will precede it: target switch_at-1 and the
+        speed into it; with real-time chunking, the targets until then are committed to the policy."""
+        images, state = self._observe(stats)
+        ahead = switch_at - index  # ticks still to run on this chunk before the switch
+        committed = None
+        if ahead > 0:
+            targets = plan.safe.targets
+            boundary = targets[switch_at - 1]
+            speed = (boundary - (targets[switch_at - 2] if switch_at >= 2 else last_sent)) / self.dt
+            if self.max_delay:
+                committed = targets[index : index + min(ahead, self.max_delay)]
+                stats.committed_chunks += 1
+        else:
+            ahead, boundary, speed = 0, last_sent, (0.0 if self.synchronous else 1.0) * last_step / self.dt
+        stats.leads.append(ahead)
+        future = self._pool.submit(self._plan, images, state, prompt, seed, ahead, boundary, speed, committed)
+        return future, tick, ahead
 
     def _rejoin(self, plan: _Plan, offset: int, last_sent: np.ndarray, last_step: np.ndarray) -> _Plan | None:
         """The plan from raw index ``offset``, safety-checked from the actual last command; None if all past."""
@@ -334,6 +411,7 @@ class ChunkExecutor:
         return _Plan(plan.raw, offset, safe, plan.expert, timings)
 
     def _start_chunk(self, plan: _Plan, last_sent: np.ndarray, stats: EpisodeStats) -> None:
+        self._next_lead(plan)
         stats.chunks += 1
         stats.experts[plan.expert] += 1
         for stage, ms in plan.timings_ms.items():

@@ -23,7 +23,7 @@ import onnxruntime as ort
 
 from kinrt_edge.core import transforms
 from kinrt_edge.core.errors import BundleError, ConfigError, ObservationError
-from kinrt_edge.core.graph_io import EXPERT_INPUTS, EXPERT_OUTPUTS, PREFIX_OUTPUTS, GraphSpec
+from kinrt_edge.core.graph_io import EXPERT_INPUTS, EXPERT_OUTPUTS, LEGACY_EXPERT_INPUTS, PREFIX_OUTPUTS, GraphSpec
 from kinrt_edge.core.manifest import CONTRACT_KEY, Manifest
 from kinrt_edge.runtime.bundle import load_bundle
 
@@ -170,16 +170,52 @@ class Policy:
         rng = self._rng if seed is None else np.random.default_rng(seed)
         return rng.standard_normal((self.manifest.horizon, self.manifest.action_dim)).astype(np.float32)
 
+    @property
+    def max_delay(self) -> int:
+        """The most committed actions an inference takes (real-time chunking); 0 for bundles exported before it."""
+        return 0 if self.manifest.rtc is None else int(self.manifest.rtc["max_delay"])
+
+    def rtc_inputs(self, committed: np.ndarray | None, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Absolute targets (d, robot dim) committed to the robot -> the expert graphs' (action_prefix, delay): the
+        model's normalized action space at this observation's state, padded to the horizon."""
+        H, D = self.manifest.horizon, self.manifest.action_dim
+        d = 0 if committed is None else len(committed)
+        if not 0 <= d <= self.max_delay:
+            what = (
+                "takes no committed actions (exported before real-time chunking)"
+                if self.manifest.rtc is None
+                else f"takes at most {self.max_delay}"
+            )
+            raise ObservationError(f"{d} committed actions, but this bundle {what}; commit fewer (or re-export the bundle)")
+        prefix = np.zeros((H, D), np.float32)
+        if d:
+            committed = np.asarray(committed, np.float32)
+            if committed.shape != (d, self.manifest.robot_dim) or not np.isfinite(committed).all():
+                raise ObservationError(
+                    f"committed actions of shape {committed.shape}, need ({d}, {self.manifest.robot_dim}) finite targets"
+                )
+            prefix[:d] = self.transform.model_actions(committed, state)
+        return prefix, np.asarray(d, np.int64)
+
     # ------------------------------------------------------------------ inference
     def infer(
-        self, images: dict[str, np.ndarray], prompt: str, state: np.ndarray, seed: int | None = None, expert: int | None = None
+        self,
+        images: dict[str, np.ndarray],
+        prompt: str,
+        state: np.ndarray,
+        seed: int | None = None,
+        expert: int | None = None,
+        committed: np.ndarray | None = None,
     ) -> PolicyOutput:
-        """One action chunk. ``seed`` fixes the flow-matching noise; ``expert`` overrides the router (evaluation)."""
+        """One action chunk. ``seed`` fixes the flow-matching noise; ``expert`` overrides the router (evaluation).
+        ``committed`` (d, robot dim): absolute targets the robot will execute before this chunk takes over (real-time
+        chunking); the chunk's first d actions are then these, and the rest continue them."""
         clock = time.perf_counter
         t0 = clock()
         state = transforms.check_state(state, self.manifest.robot_dim)
         feed = self.prefix_inputs(images, prompt, state)
         noise = self.noise(seed)
+        action_prefix, delay = self.rtc_inputs(committed, state)
         t1 = clock()
         prefix_k, prefix_v, prefix_mask, probs, chosen = self.prefix.run(list(PREFIX_OUTPUTS), feed)
         t2 = clock()
@@ -190,7 +226,9 @@ class Policy:
         if session is None:
             raise ConfigError(f"expert {chosen} was not loaded (this Policy was loaded with experts={self.loaded_experts})")
         t3 = clock()
-        expert_feed = dict(zip(EXPERT_INPUTS, (noise, prefix_k, prefix_v, prefix_mask)))
+        expert_feed = dict(zip(EXPERT_INPUTS, (noise, prefix_k, prefix_v, prefix_mask, action_prefix, delay)))
+        if self.manifest.rtc is None:  # graphs exported before real-time chunking
+            expert_feed = {name: expert_feed[name] for name in LEGACY_EXPERT_INPUTS}
         normalized = session.run(list(EXPERT_OUTPUTS), expert_feed)[0]
         t4 = clock()
         actions = self.transform.joint_targets(normalized, state)

@@ -57,8 +57,12 @@ class TorchSimPolicy:
         self.manifest = load_bundle(bundle)
         self.torch = training_side("`eval --torch`").torch_policy(checkpoint, steps=self.manifest.steps, threads=threads)
 
-    def infer(self, images, prompt, state, seed=None, expert=None):
-        return self.torch.infer(images, prompt, state, seed=seed, expert=expert)
+    @property
+    def max_delay(self) -> int:
+        return 0 if self.manifest.rtc is None else self.torch.max_delay
+
+    def infer(self, images, prompt, state, seed=None, expert=None, committed=None):
+        return self.torch.infer(images, prompt, state, seed=seed, expert=expert, committed=committed)
 
 
 def evaluate(

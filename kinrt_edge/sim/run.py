@@ -36,7 +36,9 @@ class SimRunOptions:
     max_steps: int | None = None  # default: the task's budget
     control_hz: float | None = None  # default: the bundle's rate
     actions_per_chunk: int = 25
-    lead_steps: int = 2
+    lead_steps: int = 2  # the inference delay planned for, in ticks (sim: imposed; robot: the start of a measured estimate)
+    rtc: bool | None = None  # commit the actions run during the delay (None: if the model was trained for it)
+    synchronous: bool = False  # hold still at each switch until the next chunk is there
     realtime: bool = True
     threads: int | None = None
     record: Path | None = None
@@ -120,6 +122,8 @@ def _run_task(
         control_hz=control_hz,
         actions_per_chunk=options.actions_per_chunk,
         lead_steps=options.lead_steps,
+        rtc=options.rtc,
+        synchronous=options.synchronous,
         realtime=options.realtime,
     ) as executor:
         for episode in range(options.episodes):
