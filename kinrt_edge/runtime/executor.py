@@ -121,9 +121,9 @@ def check_policy_fits(manifest, robot: Robot, control_hz: float, actions_per_chu
         )
     if not 0 <= lead_steps < actions_per_chunk or actions_per_chunk + lead_steps > manifest.horizon:  # s > d
         raise RobotMismatchError(
-            f"{actions_per_chunk} actions per chunk with {lead_steps} lead steps do not fit "
-            f"the policy's horizon of {manifest.horizon}: need 0 <= lead < actions per chunk "
-            f"and actions + lead <= horizon (at most {manifest.horizon - lead_steps} actions)"
+            f"{actions_per_chunk} actions per chunk with a delay (lead) of {lead_steps} ticks do not fit "
+            f"the policy's horizon of {manifest.horizon}: need 0 <= delay < actions per chunk "
+            f"and actions + delay <= horizon (--actions-per-chunk between {lead_steps + 1} and {manifest.horizon - lead_steps})"
         )
     cameras = getattr(robot, "camera_names", None)  # a robot that cannot list them is checked at its first frame
     missing = [c for c in manifest.camera_names if cameras is not None and c not in cameras]
