@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
+
+import pytest
 
 from kinrt_edge.sim.delay_study import Cell, cells, main
+
+BEFORE_RTC = Path(__file__).parent / "fixtures" / "bundle_before_rtc" / "bundle"
 
 
 def test_only_cells_the_executor_can_run_are_made():
@@ -29,3 +34,19 @@ def test_a_small_study_reports_each_cell_and_plots(tiny_bundle, tmp_path):
     assert by[("async", 3)]["committed_chunks"] == by[("synchronous", 3)]["committed_chunks"] == 0
     assert all(r["episodes"] == 1 and 0.0 <= r["average_success"] <= 1.0 for r in report["cells"])
     assert (tmp_path / "d.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_bundle_from_before_rtc_gets_no_inpainting_rows_and_is_no_rtc_model(tmp_path, capsys):
+    before = BEFORE_RTC
+    with pytest.raises(SystemExit):  # argparse's error: the --rtc bundle must be a prefix-conditioned model
+        main(["--plain", str(before), "--rtc", str(before), "--methods", "async"])
+    assert "not a model trained with --rtc-max-delay" in capsys.readouterr().err
+    main(
+        [
+            "--plain", str(before), "--task", "press_button", "--episodes", "1", "--delays", "2", "--chunks", "5",
+            "--methods", "async,async+inpaint", "--max-steps", "12", "--jobs", "1", "--out", str(tmp_path / "runs"),
+            "--json", str(tmp_path / "d.json"),
+        ]
+    )  # fmt: skip
+    assert "no async+inpaint rows" in capsys.readouterr().out
+    assert [r["cell"]["method"] for r in json.loads((tmp_path / "d.json").read_text())["cells"]] == ["async"]

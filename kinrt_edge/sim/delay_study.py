@@ -153,7 +153,13 @@ def main(argv: list[str] | None = None) -> None:
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         parser.error(f"unknown methods {unknown}; choose from {', '.join(METHODS)}")
-    horizon = load_bundle(args.plain).horizon
+    plain = load_bundle(args.plain)
+    if plain.rtc is None and "async+inpaint" in methods:  # it would run as async, silently: leave the rows out
+        methods.remove("async+inpaint")
+        print(f"{args.plain} was exported before real-time chunking: no async+inpaint rows (re-export it)")
+    if args.rtc is not None and (load_bundle(args.rtc).rtc or {}).get("method") != "prefix_conditioning":
+        parser.error(f"--rtc {args.rtc}: not a model trained with --rtc-max-delay (its manifest's rtc.method)")
+    horizon = plain.horizon
     todo = cells(methods, [int(d) for d in args.delays.split(",")], [int(s) for s in args.chunks.split(",")], horizon)
     tasks = resolve_tasks(args.task)
     console = Console()
