@@ -441,7 +441,10 @@ class KinRTPolicy(nn.Module):
             if force_expert is not None:
                 weights = F.one_hot(torch.full((noise.shape[0],), force_expert), self.cfg.num_experts).float()
         positions, allowed = self.suffix_geometry(mask)
-        ffns = self.moe_ffns(weights)
+        return self.euler(noise, k, v, positions, allowed, self.moe_ffns(weights), steps, trajectory, action_prefix, delay)
+
+    def euler(self, noise, k, v, positions, allowed, ffns, steps: int, trajectory=False, action_prefix=None, delay=None):
+        """The Euler loop from t=1 to t=0 with any FFNs, the committed actions put back at every step (RTC)."""
         B, trained = noise.shape[0], bool(self.cfg.rtc_max_delay)
         committed = self.committed(delay, B)
         x, dt, xs = noise, -1.0 / steps, [noise]

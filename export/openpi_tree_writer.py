@@ -13,6 +13,7 @@ serves its checkpoints.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -37,12 +38,9 @@ def full_size(num_experts: int = 4) -> KinRTConfig:
 
 def dummy_size(num_experts: int = 4) -> KinRTConfig:
     """openpi's "dummy" Gemma (64 wide, 4 deep) with a two-layer SigLIP: what openpi's own tests build."""
-    return KinRTConfig(
-        image_size=224, patch_size=14, vit_width=32, vit_depth=2, vit_heads=2, vit_mlp_dim=128,
-        width=64, depth=4, num_heads=8, num_kv_heads=1, head_dim=16, mlp_dim=128, max_tokens=200,
-        vocab_size=1024, expert_width=64, expert_mlp_dim=128, horizon=50, action_dim=32,
-        state_mode="tokens", norm_mode="quantile", action_mode="delta",
-        num_experts=num_experts, top_k=1, router_type="mlp", router_hidden=64,
+    return dataclasses.replace(
+        full_size(num_experts), vit_width=32, vit_depth=2, vit_heads=2, vit_mlp_dim=128, width=64, depth=4,
+        head_dim=16, mlp_dim=128, vocab_size=1024, expert_width=64, expert_mlp_dim=128, router_hidden=64,
     )  # fmt: skip
 
 

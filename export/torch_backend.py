@@ -58,15 +58,15 @@ class TorchPolicy:
         feed = self.transform.prefix_inputs(images, prompt, state)
         obs = {k: torch.from_numpy(v)[None] for k, v in feed.items()}  # batch of one
         noise = np.random.default_rng(seed).standard_normal((cfg.horizon, cfg.action_dim)).astype(np.float32)
-        x = eps = torch.from_numpy(noise)[None]  # (1, H, D)
+        x = torch.from_numpy(noise)[None]  # (1, H, D)
         d = 0 if committed is None else len(committed)
         if not 0 <= d <= self.max_delay:
             raise ObservationError(f"{d} committed actions, this model takes at most {self.max_delay}")
-        prefix = torch.zeros_like(x)
+        rtc = {}  # the same committed prefix the bundle's graphs are fed
         if d:
-            prefix[0, :d] = torch.from_numpy(self.transform.model_actions(np.asarray(committed, np.float32), state))
-        marked = model.committed(torch.tensor([d]), 1) if d else None
-        trained = bool(cfg.rtc_max_delay)
+            rtc = dict(
+                action_prefix=torch.from_numpy(self.transform.action_prefix(committed, state, cfg.horizon))[None], delay=torch.tensor([d])
+            )
         t1 = clock()
         k, v, mask, routing = model.prefix(**obs)
         t2 = clock()
@@ -77,11 +77,7 @@ class TorchPolicy:
         ffns = self._ffns(chosen)
         positions, allowed = model.suffix_geometry(mask)
         t3 = clock()
-        for i in range(self.steps):  # Euler from t=1 (noise) to t=0, the committed actions put back at each step
-            t = 1.0 - i / self.steps
-            x = model.fix_committed(x, t, eps, prefix, marked, trained)
-            x = x + (-1.0 / self.steps) * model.velocity(x, k, v, positions, allowed, model.step_modulations(t, 1, marked), ffns)
-        x = model.fix_committed(x, 0.0, eps, prefix, marked, trained)
+        x = model.euler(x, k, v, positions, allowed, ffns, self.steps, **rtc)  # the training code's loop, RTC included
         t4 = clock()
         normalized = x[0].numpy()
         actions = self.transform.joint_targets(normalized, state)

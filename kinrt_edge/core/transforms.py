@@ -236,6 +236,20 @@ class ObservationTransform:
         """Absolute target chunks (..., H, D) at states (..., D) -> normalized model actions (training targets)."""
         return self.pad(self.action_stats.normalize(relative_to_state(chunks, state, self.delta_mask), self.norm_mode))
 
+    def action_prefix(self, committed: np.ndarray | None, state: np.ndarray, horizon: int) -> np.ndarray:
+        """Absolute targets (d, robot dim) committed to the robot -> (horizon, model dim): their normalized model
+        actions at this state first, zeros after (real-time chunking's committed prefix)."""
+        prefix = np.zeros((horizon, self.padded_dim), np.float32)
+        if committed is None or len(committed) == 0:
+            return prefix
+        committed = np.asarray(committed, np.float32)
+        if committed.ndim != 2 or committed.shape[1] != self.action_dim or not np.isfinite(committed).all():
+            raise ObservationError(
+                f"committed actions of shape {committed.shape}, need ({len(committed)}, {self.action_dim}) finite targets"
+            )
+        prefix[: len(committed)] = self.model_actions(committed, state)
+        return prefix
+
     def joint_targets(self, normalized: np.ndarray, state: np.ndarray) -> np.ndarray:
         """Normalized (H, model dim) output -> absolute joint targets (H, robot dim): the padding is dropped."""
         robot = np.asarray(normalized)[..., : self.action_dim]

@@ -178,7 +178,6 @@ class Policy:
     def rtc_inputs(self, committed: np.ndarray | None, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Absolute targets (d, robot dim) committed to the robot -> the expert graphs' (action_prefix, delay): the
         model's normalized action space at this observation's state, padded to the horizon."""
-        H, D = self.manifest.horizon, self.manifest.action_dim
         d = 0 if committed is None else len(committed)
         if not 0 <= d <= self.max_delay:
             what = (
@@ -187,15 +186,7 @@ class Policy:
                 else f"takes at most {self.max_delay}"
             )
             raise ObservationError(f"{d} committed actions, but this bundle {what}; commit fewer (or re-export the bundle)")
-        prefix = np.zeros((H, D), np.float32)
-        if d:
-            committed = np.asarray(committed, np.float32)
-            if committed.shape != (d, self.manifest.robot_dim) or not np.isfinite(committed).all():
-                raise ObservationError(
-                    f"committed actions of shape {committed.shape}, need ({d}, {self.manifest.robot_dim}) finite targets"
-                )
-            prefix[:d] = self.transform.model_actions(committed, state)
-        return prefix, np.asarray(d, np.int64)
+        return self.transform.action_prefix(committed, state, self.manifest.horizon), np.asarray(d, np.int64)
 
     # ------------------------------------------------------------------ inference
     def infer(
