@@ -32,6 +32,29 @@ from kinrt_edge.core.errors import ExportError
 from kinrt_edge.plugins import missing_extra
 
 
+def lerobot_camera_option():
+    return typer.Option(
+        None,
+        "--lerobot-camera",
+        help="LeRobot datasets: DATASET_KEY=CAMERA (e.g. observation.images.top=base_0_rgb), repeatable; default: keys named "
+        "after the policy's cameras or the DIYRobot's cam_high/cam_left_wrist/cam_right_wrist.",
+    )
+
+
+def lerobot_keys(cameras: Optional[list[str]], state: str, action: str, units: str):
+    """The LeRobot key mapping from the command's options (ignored for this project's own datasets)."""
+    from kinrt_edge.data.lerobot_format import LeRobotKeys, parse_camera_map
+
+    return LeRobotKeys(cameras=parse_camera_map(cameras), state=state, action=action, units=units)
+
+
+STATE_HELP = "LeRobot datasets: the 14-D state key."
+ACTION_HELP = "LeRobot datasets: the 14-D action key."
+UNITS_HELP = (
+    "LeRobot datasets: units of state and action: auto (what the dataset records, else degrees as the DIYRobot records), deg or rad."
+)
+
+
 def needs_training_extra(fn):
     """Turn a missing torch/onnx/scikit-learn into one line naming `pip install 'kinrt-edge[export]'`."""
 
@@ -69,7 +92,7 @@ def init_checkpoint(
 
 
 def cluster(
-    data: Path = typer.Argument(..., help="Dataset folder written by `kinrt-edge collect`."),
+    data: Path = typer.Argument(..., help="Dataset folder written by `kinrt-edge collect`, or a LeRobot v2.1/v3.0 dataset folder."),
     k: int = typer.Option(4, "--k", min=1, help="Number of kinematic archetypes (= MoE experts)."),
     output: Path = typer.Option(Path("labels.npz"), "-o", "--output", help="Labels file to write."),
     source: ClusterSource = typer.Option(
@@ -78,13 +101,17 @@ def cluster(
     seed: int = typer.Option(0, help="Seed of the K-means initialisation and the fit subsample."),
     pca_dim: int = typer.Option(64, min=1, help="PCA dimensions before K-means."),
     max_fit_frames: int = typer.Option(50_000, min=1, help="Fit on at most this many frames; label all."),
+    lerobot_camera: Optional[list[str]] = lerobot_camera_option(),
+    lerobot_state: str = typer.Option("observation.state", help=STATE_HELP),
+    lerobot_action: str = typer.Option("action", help=ACTION_HELP),
+    units: str = typer.Option("auto", help=UNITS_HELP),
 ) -> None:
     """Kinematic archetype clustering of every frame's 50-step action chunk into router labels."""
     from export import clustering
     from kinrt_edge.data.archetypes import save_labels
-    from kinrt_edge.data.dataset import DemoDataset
+    from kinrt_edge.data.sources import open_dataset
 
-    dataset = DemoDataset(data)
+    dataset = open_dataset(data, keys=lerobot_keys(lerobot_camera, lerobot_state, lerobot_action, units))
     with console.status(f"clustering {len(dataset)} frames of {len(dataset.episodes)} episodes"):
         try:
             result, chunks = clustering.cluster_dataset(
@@ -104,7 +131,7 @@ def cluster(
 
 
 def train_cmd(
-    data: Path = typer.Argument(..., help="Dataset folder written by `kinrt-edge collect`."),
+    data: Path = typer.Argument(..., help="Dataset folder written by `kinrt-edge collect`, or a LeRobot v2.1/v3.0 dataset folder."),
     labels: Optional[Path] = typer.Option(None, help="labels.npz from `kinrt-edge cluster` (needed by --routing kinrt)."),
     preset: PresetName = typer.Option("demo", help="Model preset."),
     output: Path = typer.Option(Path("ckpt.pt"), "-o", "--output", help="Checkpoint to write (plus <output>.state to resume)."),
@@ -122,6 +149,14 @@ def train_cmd(
     resume: bool = typer.Option(False, help="Continue from <output>.state if it exists."),
     rtc_max_delay: int = typer.Option(
         0, min=0, help="Training-time real-time chunking: give each chunk's first d <= D actions clean (flow time 0), not in the loss."
+    ),
+    lerobot_camera: Optional[list[str]] = lerobot_camera_option(),
+    lerobot_state: str = typer.Option("observation.state", help=STATE_HELP),
+    lerobot_action: str = typer.Option("action", help=ACTION_HELP),
+    units: str = typer.Option("auto", help=UNITS_HELP),
+    norm_stats: str = typer.Option(
+        "computed",
+        help="computed from the frames, or dataset: a LeRobot dataset's own meta/stats.json (state; absolute action joints).",
     ),
 ):
     """Train a KinRT policy (flow matching + supervised router + balanced sampling) on CPU."""
@@ -142,7 +177,9 @@ def train_cmd(
         ema_decay=ema_decay,
         seed=seed,
         rtc_max_delay=rtc_max_delay,
+        norm_stats=norm_stats,
     )
+    keys = lerobot_keys(lerobot_camera, lerobot_state, lerobot_action, units)
     with Progress(
         TextColumn("[bold]train"),
         BarColumn(),
@@ -160,7 +197,7 @@ def train_cmd(
             if not console.is_terminal and r["step"] % 50 == 0:  # logs to a file get a line now and then
                 console.print(f"step {r['step']}/{steps} {info} ({r['seconds']:.0f} s)")
 
-        ckpt = train(data, labels, output, tc, resume=resume, progress=show, threads=threads)
+        ckpt = train(data, labels, output, tc, resume=resume, progress=show, threads=threads, keys=keys)
     console.print(f"wrote {output} ({ckpt.extra['step']} steps, {routing} routing)")
 
 

@@ -40,6 +40,8 @@ from kinrt_edge.core.text import shorten
 from kinrt_edge.core.transforms import NormStats, ObservationTransform, StateMode, relative_to_state, scale_images
 from kinrt_edge.data.archetypes import load_labels
 from kinrt_edge.data.dataset import DemoDataset, action_chunks
+from kinrt_edge.data.lerobot_format import LeRobotKeys
+from kinrt_edge.data.sources import open_dataset
 
 
 @dataclass
@@ -62,6 +64,13 @@ class TrainConfig:
     # training-time real-time chunking (arXiv 2512.05964): each sample's first d ~ U{0..D} actions given clean at
     # flow time 0 and left out of the loss, so at run time the committed actions can be fed the same way; 0 = off
     rtc_max_delay: int = 0
+    # normalization statistics: "computed" from the frames, or "dataset": a LeRobot dataset's own meta/stats.json
+    # (state: mean/std and, when it has them, q01/q99; actions: the absolute joints only, since delta-joint
+    # statistics exist only relative to each frame's state and are always computed)
+    norm_stats: str = "computed"
+
+
+NORM_STATS = ("computed", "dataset")
 
 
 @dataclass
@@ -99,8 +108,39 @@ def check_prompts_fit(dataset: DemoDataset, data_dir: Path, cfg) -> None:
         )
 
 
-def load_training_data(data_dir: Path, labels_path: Path | None, cfg, horizon: int) -> TrainingData:
-    dataset = DemoDataset(data_dir)
+def _dataset_stats(computed: NormStats, given: dict[str, np.ndarray] | None, use: np.ndarray) -> NormStats:
+    """``computed`` with the dataset's own figures where ``use`` is True (quantiles only where the dataset has them)."""
+    if given is None:
+        return computed
+    fields = {k: getattr(computed, k).copy() for k in NormStats.FIELDS}
+    for k in NormStats.FIELDS:
+        if k in given:
+            fields[k][use] = given[k][use]
+    return NormStats(**fields)
+
+
+def training_stats(dataset: DemoDataset, data_dir: Path, state: np.ndarray, relative: np.ndarray, delta_mask, how: str):
+    """(state stats, action stats) for normalization: computed from the frames, or the dataset's own (see TrainConfig)."""
+    state_stats, action_stats = NormStats.from_data(state), NormStats.from_data(relative.reshape(-1, relative.shape[-1]))
+    if how == "computed":
+        return state_stats, action_stats
+    if how != "dataset":
+        raise KinRTError(f"--norm-stats must be one of {NORM_STATS}, got {how!r}")
+    if not dataset.stats:
+        raise KinRTError(
+            f"{data_dir} carries no statistics of its own (a LeRobot dataset's meta/stats.json); train with --norm-stats computed"
+        )
+    absolute = ~np.asarray(delta_mask, dtype=bool)
+    return (
+        _dataset_stats(state_stats, dataset.stats.get("state"), np.ones(len(absolute), bool)),
+        _dataset_stats(action_stats, dataset.stats.get("action"), absolute),
+    )
+
+
+def load_training_data(
+    data_dir: Path, labels_path: Path | None, cfg, horizon: int, keys: LeRobotKeys | None = None, norm_stats: str = "computed"
+) -> TrainingData:
+    dataset = open_dataset(data_dir, keys=keys, image_size=cfg.image_size)  # a LeRobot dataset's frames are resized to the preset's
     if dataset.meta.image_size != cfg.image_size:
         raise KinRTError(
             f"{data_dir} was recorded at {dataset.meta.image_size} px but preset needs {cfg.image_size} px; "
@@ -117,8 +157,8 @@ def load_training_data(data_dir: Path, labels_path: Path | None, cfg, horizon: i
     chunk = np.concatenate(chunks).astype(np.float32)
     delta_mask = joints.DELTA_MASK if cfg.action_mode == "delta" else (False,) * cfg.action_dim
     relative = relative_to_state(chunk, state, delta_mask)
-    action_stats = NormStats.from_data(relative.reshape(-1, relative.shape[-1]))
-    transform = ObservationTransform.for_model(cfg, tokenizer.DEFAULT, NormStats.from_data(state), action_stats, delta_mask)
+    state_stats, action_stats = training_stats(dataset, data_dir, state, relative, delta_mask, norm_stats)
+    transform = ObservationTransform.for_model(cfg, tokenizer.DEFAULT, state_stats, action_stats, delta_mask)
     norm_state = transform.state_stats.normalize(state, transform.norm_mode)
     toks = [transform.prompt_tokens(p, s) for p, s in zip(prompts, norm_state)]
     table = dataset.frame_table()
@@ -186,7 +226,14 @@ def training_step(model: KinRTPolicy, obs: dict, actions: torch.Tensor, labels: 
 
 
 def train(
-    data_dir: Path, labels_path: Path | None, output: Path, tc: TrainConfig, resume: bool = False, progress=None, threads: int | None = None
+    data_dir: Path,
+    labels_path: Path | None,
+    output: Path,
+    tc: TrainConfig,
+    resume: bool = False,
+    progress=None,
+    threads: int | None = None,
+    keys: LeRobotKeys | None = None,
 ) -> Checkpoint:
     if threads:
         torch.set_num_threads(threads)
@@ -199,7 +246,7 @@ def train(
     if tc.routing == "dense":
         overrides["num_experts"] = 0
     cfg = preset(tc.preset, **overrides)
-    data = load_training_data(data_dir, labels_path, cfg, cfg.horizon)
+    data = load_training_data(data_dir, labels_path, cfg, cfg.horizon, keys=keys, norm_stats=tc.norm_stats)
     model = KinRTPolicy(cfg)
     init_for_training(model, tc.seed)
     model.train()

@@ -20,6 +20,8 @@ from kinrt_edge import __version__, plugins
 from kinrt_edge.cli_support import (
     CanInterface,
     PresetName,
+    ServeProtocol,
+    ServeUnits,
     check_output_file,
     check_output_folder,
     clear_errors,
@@ -64,6 +66,9 @@ def collect(
     seed: int = typer.Option(0, min=0, help="First episode seed; episodes use seed, seed+1, ..."),
     control_hz: float = typer.Option(20.0, min=1.0, help="Control rate the frames are recorded at."),
     keep_failed: bool = typer.Option(False, help="Also store failed episodes (flagged; the loader hides them)."),
+    dataset_format: str = typer.Option(
+        "kinrt", "--format", help="kinrt (dataset.json + .npz, resumable) or lerobot (LeRobot v3.0: parquet + H.264 mp4, a new folder)."
+    ),
 ) -> None:
     """Record scripted-expert demonstrations in the MuJoCo sim: cameras, joint state, commanded targets."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -72,6 +77,8 @@ def collect(
     from kinrt_edge.sim import collect as collection
 
     tasks = resolve_tasks(task)
+    if dataset_format not in collection.FORMATS:
+        raise KinRTError(f"--format {shorten(dataset_format)!r}: choose one of {', '.join(collection.FORMATS)}")
     check_output_folder(output, "--output")  # before the first episode is recorded
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=console) as progress:
         bars = {name: progress.add_task(name, total=episodes) for name in tasks}
@@ -82,7 +89,15 @@ def collect(
             )
 
         tallies = collection.collect(
-            output, tasks, episodes, image_size=image_size, seed=seed, control_hz=control_hz, keep_failed=keep_failed, on_episode=show
+            output,
+            tasks,
+            episodes,
+            image_size=image_size,
+            seed=seed,
+            control_hz=control_hz,
+            keep_failed=keep_failed,
+            on_episode=show,
+            dataset_format=dataset_format,
         )
     for name, tally in tallies.items():
         if tally.kept < episodes:
@@ -228,8 +243,19 @@ def run(
         help="Robot: NAME=DEVICE per motor-table channel, replacing the table's device for it "
         "(e.g. left=/dev/ttyUSB0 for firmware_bridge/diyrobot.toml); repeatable.",
     ),
+    policy: Optional[str] = typer.Option(
+        None,
+        "--policy",
+        help="Robot: run the inference on a policy server, ws://HOST:PORT (kinrt-edge serve, or openpi's: then --bundle names "
+        "the bundle it serves); executor, safety layer and bridge stay here.",
+    ),
+    policy_timeout: float = typer.Option(
+        2.0, min=0.05, help="Robot with --policy: seconds a server answer may take before the robot is stopped and parked."
+    ),
 ):
     """Run a policy in closed loop: cameras -> runtime -> safety -> actuators, chunk after chunk."""
+    if policy is not None and robot is None:
+        raise KinRTError("--policy ws://HOST:PORT drives the robot (--robot ...); the sim runs its bundle here")
     if robot is not None:
         from kinrt_edge.robot.run import RobotRunOptions, parse_cameras, parse_channels, resolve_prompt, run_robot
 
@@ -255,6 +281,8 @@ def run(
             channels=parse_channels(channel),
             calibration=calibration,
             out_dir=out,
+            policy=policy,
+            policy_timeout_s=policy_timeout,
         )
         run_robot(bundle, options, console)
         return
@@ -283,6 +311,28 @@ def run(
         prompt=prompt,
     )
     run_sim(bundle, options, console)
+
+
+@app.command("serve")
+@clear_errors
+def serve_cmd(
+    bundle: Optional[Path] = typer.Argument(None, help="Bundle folder (default: the embedded one)."),
+    host: str = typer.Option(
+        "0.0.0.0", help="Address to listen on: 0.0.0.0 every interface (as openpi's server), 127.0.0.1 this machine only."
+    ),
+    port: int = typer.Option(8000, min=0, max=65535, help="TCP port (8000 as openpi; 0 picks a free one)."),
+    protocol: ServeProtocol = typer.Option(
+        "openpi", help="openpi: openpi's websocket protocol (msgpack-numpy); diyrobot-tcp: the DIYRobot's 4-byte length + JSON."
+    ),
+    units: ServeUnits = typer.Option(
+        "rad", help="rad: state and actions as the bundle has them; deg: the client sends the state and gets actions in degrees."
+    ),
+    threads: Optional[int] = typer.Option(None, min=1, callback=thread_count, help="ONNX Runtime intra-op threads (default: all cores)."),
+):
+    """Serve a policy to remote robots: openpi's websocket protocol (an unmodified openpi-client works) or the DIYRobot's TCP one."""
+    from kinrt_edge.serving.serve import ServeOptions, serve
+
+    serve(bundle, ServeOptions(host=host, port=port, protocol=protocol, units=units, threads=threads), console)
 
 
 @app.command("calibrate")

@@ -116,6 +116,8 @@ PromptFormatName = Literal[PROMPT_FORMATS]  # openpi's prompt layouts (SentenceP
 RouterType = Literal["linear", "mlp"]
 ActionModeName = Literal["delta", "absolute"]
 CanInterface = Literal[tuple(sorted(can.interfaces.VALID_INTERFACES))]  # python-can's, in this install
+ServeProtocol = Literal["openpi", "diyrobot-tcp"]  # kinrt-edge serve (kinrt_edge/serving/serve.py PROTOCOLS)
+ServeUnits = Literal["rad", "deg"]  # kinrt-edge serve --units (kinrt_edge/serving/request.py UNITS)
 
 
 # The chunk-switching options `run` and `eval` share (kinrt_edge/runtime/executor.py).

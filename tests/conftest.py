@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import os
 import random
+import re
+import subprocess
+import sys
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
@@ -90,3 +94,37 @@ def sp_model(tmp_path_factory):
         minloglevel=2,
     )
     return folder / "paligemma_tokenizer.model"
+
+
+@dataclass
+class ServeProcess:
+    proc: subprocess.Popen
+    url: str = ""  # ws://127.0.0.1:PORT once it listens
+    stderr: list[str] = field(default_factory=list)  # its lines so far (a reader thread drains the pipe)
+
+
+@pytest.fixture
+def serve_process(tiny_bundle):
+    """`kinrt-edge serve` of the tiny bundle in a process of its own (killable, interruptible), on a free loopback port."""
+    cmd = [sys.executable, "-m", "kinrt_edge.cli", "serve", str(tiny_bundle), "--host", "127.0.0.1", "--port", "0", "--threads", "1"]
+    served = ServeProcess(subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True))
+
+    def read():
+        for line in served.proc.stderr:
+            served.stderr.append(line)
+            match = re.search(r"ws://127\.0\.0\.1:(\d+)", line)
+            if match and not served.url:
+                served.url = match.group(0)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 60
+    while not served.url and served.proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        assert served.url, f"kinrt-edge serve did not start: {''.join(served.stderr)[-2000:]}"
+        yield served
+    finally:
+        served.proc.kill()
+        served.proc.wait(timeout=30)
+        reader.join(timeout=10)

@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from kinrt_edge.cli import app
 from kinrt_edge.core.joints import JOINT_NAMES
 from kinrt_edge.core.tasks import PROMPTS
+from kinrt_edge.data.video import video_info
 from kinrt_edge.safety import Reason
 from kinrt_edge.sim.tasks import TASK_NAMES
 
@@ -67,12 +68,14 @@ def test_a_short_episode_writes_its_summary_and_video(tiny_bundle, tmp_path):
     run_summary = json.loads((tmp_path / "runs" / "summary.json").read_text())
     assert [e["seed"] for e in run_summary["episodes"]] == [3, 4]
 
-    capture = cv2.VideoCapture(str(video))
-    frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+    info = video_info(video)
+    assert (info.codec, info.pix_fmt) == ("h264", "yuv420p")  # what browsers play
+    assert info.frames == sum(s["steps"] for s in summaries) and info.fps == 20
+    assert (info.height, info.width) == (240 + 22, 3 * 240)  # three camera views side by side under a caption
+    capture = cv2.VideoCapture(str(video))  # and another decoder reads it too
     ok, frame = capture.read()
     capture.release()
-    assert ok and frames == sum(s["steps"] for s in summaries)
-    assert frame.shape == (240 + 22, 3 * 240, 3)  # three camera views side by side under a caption
+    assert ok and frame.shape == (240 + 22, 3 * 240, 3) and frame.std() > 5  # a picture, not a blank
     assert not list(tmp_path.glob(".*partial*"))  # written under a temporary name, then moved
 
 

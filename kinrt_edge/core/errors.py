@@ -7,7 +7,8 @@
     ├── ObservationError            an observation does not match what the policy expects
     ├── RobotMismatchError          a bundle does not fit the robot (joints, dims, rate)
     ├── ConfigError                 a config file (motor table, ...) is invalid
-    └── SafetyError                 the safety layer refused to let anything through
+    ├── SafetyError                 the safety layer refused to let anything through
+    └── RemotePolicyError           a policy server cannot be reached, dropped the link, timed out or refused a request
 
 ``firmware_bridge`` keeps its own tree under ``firmware_bridge.errors`` (root
 ``BridgeError``): it knows nothing of models and never imports ``kinrt_edge``. The
@@ -44,4 +45,8 @@ class ConfigError(KinRTError):
 
 
 class SafetyError(KinRTError):
+    pass
+
+
+class RemotePolicyError(KinRTError):
     pass

@@ -152,7 +152,7 @@ class DemoWriter:
 
     def add(self, episode: Episode) -> EpisodeInfo:
         """Validate and write one episode, then rewrite the index."""
-        _check_episode(episode, self.meta)
+        check_episode(episode, self.meta)
         info = EpisodeInfo(
             index=len(self._episodes),
             file=f"episode_{len(self._episodes):06d}.npz",
@@ -197,9 +197,18 @@ class DemoDataset:
     frame indices run over the episodes shown, in index order.
     """
 
+    # The dataset's own normalization statistics (name -> NormStats-like dict in the policy's joint order and units),
+    # when its format carries them (LeRobot's meta/stats.json); this format has none: they are computed from the data.
+    stats: dict[str, dict[str, np.ndarray]] | None = None
+
     def __init__(self, root: str | os.PathLike, *, include_failed: bool = False, cache_episodes: int = 8):
         self.root = Path(root)
-        self.meta, episodes = _read_index(self.root)
+        meta, episodes = _read_index(self.root)
+        self._show(meta, episodes, include_failed, cache_episodes)
+
+    def _show(self, meta: DatasetMeta, episodes: list[EpisodeInfo], include_failed: bool, cache_episodes: int) -> None:
+        """Index the episodes shown (shared with the other formats' readers, which subclass this view)."""
+        self.meta = meta
         self.episodes: tuple[EpisodeInfo, ...] = tuple(e for e in episodes if include_failed or e.success)
         if not self.episodes:
             raise DatasetError(f"{self.root} has no {'' if include_failed else 'successful '}episodes")
@@ -224,13 +233,15 @@ class DemoDataset:
         if images and position in self._cache:
             self._cache.move_to_end(position)
             return self._cache[position]
-        info = self.episodes[position]
-        episode = _read_episode(self.root / info.file, info, self.meta, images)
+        episode = self._read(self.episodes[position], images)
         if images and self._cache_size > 0:
             self._cache[position] = episode
             if len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
         return episode
+
+    def _read(self, info: EpisodeInfo, images: bool) -> Episode:
+        return _read_episode(self.root / info.file, info, self.meta, images)
 
     def iter_episodes(self, *, images: bool = True) -> Iterator[tuple[EpisodeInfo, Episode]]:
         for position, info in enumerate(self.episodes):
@@ -336,11 +347,11 @@ def _read_episode(path: Path, info: EpisodeInfo, meta: DatasetMeta, images: bool
             f"{path} holds {episode.num_frames} frames of {episode.task!r}, but {INDEX_FILE} lists "
             f"{info.num_frames} frames of {info.task!r}; the dataset was modified, re-collect it"
         )
-    _check_episode(episode, meta, check_images=images)
+    check_episode(episode, meta, check_images=images)
     return episode
 
 
-def _check_episode(episode: Episode, meta: DatasetMeta, *, check_images: bool = True) -> None:
+def check_episode(episode: Episode, meta: DatasetMeta, *, check_images: bool = True) -> None:
     n = episode.num_frames
     if n < 1:
         raise DatasetError("an episode needs at least one frame")

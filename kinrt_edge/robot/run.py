@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.markup import escape
 
@@ -35,6 +36,7 @@ from kinrt_edge.robot.motor_limits import load_motor_table
 from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.executor import ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
+from kinrt_edge.runtime.remote_policy import RemotePolicy
 from kinrt_edge.safety import SafetyLayer
 
 DEFAULT_MAX_STEPS = 400
@@ -61,6 +63,8 @@ class RobotRunOptions:
     calibration: Path | None = None  # default: the table's default calibration file (calibration_store), when it needs one
     max_image_age_ms: float = 200.0
     out_dir: Path = Path("runs")
+    policy: str | None = None  # ws://HOST:PORT: inference on a policy server (kinrt-edge serve, openpi's); None: the bundle here
+    policy_timeout_s: float = 2.0  # a remote answer later than this stops and parks the robot
 
 
 def parse_cameras(specs: list[str] | None) -> dict[str, str]:
@@ -146,28 +150,70 @@ def run_robot(bundle: Path | None, options: RobotRunOptions, console: Console | 
     # The table and its calibration first: a robot that may not be enabled is refused before the policy loads.
     table = load_robot_table(robot_table_path(options.robot, options.motors), options.channels)  # checked against the URDF
     calibration = resolve_calibration(table, options.robot, options.calibration, dry_run=options.dry_run)
-    bundle_dir = resolve_bundle(bundle)
-    policy = Policy.load(bundle_dir, threads=options.threads)
-    check_prompt_fits(prompt, policy)
+    if options.policy is None:
+        bundle_dir = resolve_bundle(bundle)
+        policy = Policy.load(bundle_dir, threads=options.threads)
+        check_prompt_fits(prompt, policy)
+    else:
+        bundle_dir = None if bundle is None else resolve_bundle(bundle)
+        policy = open_remote_policy(options, prompt, None if bundle_dir is None else read_manifest(bundle_dir))
     manifest = policy.manifest
     control_hz = float(options.control_hz or manifest.control_hz)
     safety = SafetyLayer(control_hz)
     max_steps = options.max_steps or DEFAULT_MAX_STEPS
     mode = "dry run, motors stay disabled" if options.dry_run else "motors enabled"
     console.print(f"robot {escape(options.robot)}: opening ({mode}) at {control_hz:g} Hz")  # a channel name may hold [brackets]
-    robot = CanRobot.open(
-        options.robot,
-        motors=table,
-        can_interface=options.can_interface,
-        control_hz=control_hz,
-        dry_run=options.dry_run,
-        cameras=options.cameras or None,
-        image_size=manifest.image_size,
-        max_image_age_s=options.max_image_age_ms * 1e-3,
-        calibration=calibration,
-    )
+    try:
+        robot = CanRobot.open(
+            options.robot,
+            motors=table,
+            can_interface=options.can_interface,
+            control_hz=control_hz,
+            dry_run=options.dry_run,
+            cameras=options.cameras or None,
+            image_size=manifest.image_size,
+            max_image_age_s=options.max_image_age_ms * 1e-3,
+            calibration=calibration,
+        )
+    except BaseException:
+        _close_policy(policy)
+        raise
+    try:
+        return _run_episodes(policy, robot, safety, bundle_dir, prompt, table, control_hz, max_steps, options, console)
+    finally:
+        _close_policy(policy)
+
+
+def open_remote_policy(options: RobotRunOptions, prompt: str, bundle_manifest) -> RemotePolicy:
+    """Connect to the policy server and run one inference on a blank observation, so that an unreachable server, a
+    policy that does not fit or a prompt it refuses is found before the robot opens, not with the motors enabled."""
+    policy = RemotePolicy(options.policy, options.policy_timeout_s, bundle_manifest)
+    try:
+        m = policy.manifest
+        blank = {name: np.zeros((m.image_size, m.image_size, 3), np.uint8) for name in m.camera_names}
+        policy.infer(blank, prompt, np.zeros(m.robot_dim, np.float32), seed=0)
+    except BaseException:
+        policy.close()
+        raise
+    return policy
+
+
+def _close_policy(policy) -> None:
+    close = getattr(policy, "close", None)  # a remote policy's connection; a local Policy holds nothing to close
+    if close is not None:
+        close()
+
+
+def _run_episodes(policy, robot, safety, bundle_dir, prompt, table, control_hz, max_steps, options, console) -> list[dict]:
     summaries: list[dict] = []
-    run_summary = {"bundle": str(bundle_dir), "robot": options.robot, "prompt": prompt, "episodes": summaries}
+    run_summary = {
+        "bundle": None if bundle_dir is None else str(bundle_dir),
+        "robot": options.robot,
+        "prompt": prompt,
+        "episodes": summaries,
+    }
+    if options.policy is not None:
+        run_summary["policy_server"] = options.policy
     run_summary["calibration"] = robot.bus.table.calibration
     if robot.bus.uncalibrated:  # a dry run without calibration: what it reads is not where the joints are
         run_summary["warnings"] = [f"{table.source} is not calibrated: joint positions are read with its placeholder zeros"]

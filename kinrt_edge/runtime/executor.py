@@ -98,6 +98,8 @@ class PolicyLike(Protocol):
         """-> object with .actions (H, D) absolute targets, .expert, .router_probs, .timings_ms; ``committed=`` (d, D)
         absolute targets the robot runs before the chunk takes over, when max_delay >= d > 0"""
 
+    # optional: ``failure() -> Exception | None``, checked every tick (a remote policy's dropped link stops the robot at once)
+
 
 def check_policy_fits(manifest, robot: Robot, control_hz: float, actions_per_chunk: int, lead_steps: int) -> None:
     """Refuse a bundle that does not fit the robot or the loop, naming what differs and what to do."""
@@ -331,6 +333,7 @@ class ChunkExecutor:
         pending: tuple[Future, int, int] | None = None  # (worker result, tick observed, offset it was checked at)
         clock = time.perf_counter()
         for tick in range(max_steps):
+            self._raise_if_failed(pending)
             if pending is not None and index >= switch_at:
                 future, observed, checked_at = pending
                 if self._ready(future, tick - observed - 1):
@@ -375,6 +378,17 @@ class ChunkExecutor:
         if pending is not None:
             pending[0].result()  # let the worker finish before the next episode resets the robot
         return stats
+
+    def _raise_if_failed(self, pending) -> None:
+        """Stop at this tick, before another target is sent, when the next chunk cannot come: its inference failed, or
+        the policy reports itself unusable (``failure()``: a remote policy whose link dropped). The robot is then
+        parked by its owner instead of running out the current chunk."""
+        if pending is not None and pending[0].done() and pending[0].exception() is not None:
+            raise pending[0].exception()
+        failure = getattr(self.policy, "failure", None)
+        error = failure() if failure is not None else None
+        if error is not None:
+            raise error
 
     def _ready(self, future: Future, elapsed: int) -> bool:
         """Whether the next chunk takes over now: in real time when it is there; in the unpaced sim after the

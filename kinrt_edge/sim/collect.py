@@ -11,6 +11,10 @@ recorded and the loader hides them by default); failed seeds are skipped and
 the next seed tried, up to ``max_attempts`` per wanted episode. Collecting into
 a folder that already holds a compatible dataset resumes: (task, seed) pairs
 already stored are skipped and count toward ``episodes``.
+
+``dataset_format="lerobot"`` writes a LeRobot v3.0 dataset instead (parquet + H.264 videos,
+`kinrt_edge.data.lerobot_writer`): written whole into a hidden sibling and moved into place at the end, so
+it never resumes and an interrupted collection leaves nothing.
 """
 
 from __future__ import annotations
@@ -21,11 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kinrt_edge.data.dataset import DatasetMeta, DemoWriter, Episode
+from kinrt_edge.data.dataset import DatasetError, DatasetMeta, DemoWriter, Episode
 from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim
 from kinrt_edge.sim.expert import scripted_episode
 
 BUDGET_HZ = 20.0  # Task.max_steps counts control steps at this rate
+FORMATS = ("kinrt", "lerobot")
 
 
 def record_episode(sim: DIYRobotSim, seed: int) -> Episode:
@@ -70,10 +75,29 @@ def collect(
     keep_failed: bool = False,
     max_attempts: int = 3,
     on_episode: Callable[[str, Episode, TaskTally], None] | None = None,
+    dataset_format: str = "kinrt",
 ) -> dict[str, TaskTally]:
     """Collect ``episodes`` successful demonstrations of each task into ``out``; returns a tally per task."""
-    writer = DemoWriter(out, DatasetMeta(control_hz=control_hz, image_size=image_size))
+    meta = DatasetMeta(control_hz=control_hz, image_size=image_size)
+    if dataset_format == "lerobot":
+        from kinrt_edge.data.lerobot_writer import LeRobotWriter  # pyarrow: only for this format
+
+        writer = LeRobotWriter(out, meta)
+        try:
+            tallies = _collect(writer, {}, tasks, episodes, seed, control_hz, image_size, keep_failed, max_attempts, on_episode)
+        except BaseException:
+            writer.abort()
+            raise
+        writer.finish()
+        return tallies
+    if dataset_format != "kinrt":
+        raise DatasetError(f"unknown dataset format {dataset_format!r}; choose one of {', '.join(FORMATS)}")
+    writer = DemoWriter(out, meta)
     stored = {(e.task, e.seed): e.success for e in writer.episodes}
+    return _collect(writer, stored, tasks, episodes, seed, control_hz, image_size, keep_failed, max_attempts, on_episode)
+
+
+def _collect(writer, stored, tasks, episodes, seed, control_hz, image_size, keep_failed, max_attempts, on_episode) -> dict[str, TaskTally]:
     tallies = {}
     for task in tasks:
         tally = tallies[task] = TaskTally(kept=sum(ok for (t, _), ok in stored.items() if t == task))

@@ -20,7 +20,7 @@ from rich.table import Table
 
 from kinrt_edge.core.fsio import write_json
 from kinrt_edge.data.archetypes import load_labels
-from kinrt_edge.data.dataset import DemoDataset
+from kinrt_edge.data.sources import open_dataset
 from kinrt_edge.plugins import training_side
 from kinrt_edge.runtime.bundle import load_bundle, resolve_bundle
 from kinrt_edge.runtime.policy import Policy
@@ -30,7 +30,7 @@ from kinrt_edge.sim.run import SimRunOptions, run_sim
 def router_accuracy(bundle: Path, data_dir: Path, labels_path: Path, max_frames: int = 2000, seed: int = 0) -> dict:
     """Router choice vs archetype label on up to ``max_frames`` frames of a demonstration set."""
     policy = Policy.load(bundle)
-    dataset = DemoDataset(data_dir)
+    dataset = open_dataset(data_dir, image_size=policy.manifest.image_size)  # ours or a LeRobot dataset (frames resized)
     labels = load_labels(labels_path)
     model = labels.model
     if model is None:
@@ -80,7 +80,9 @@ def evaluate(
         name = f"torch:{Path(torch_checkpoint).name}" if torch_checkpoint else str(bundle)
         console.print(f"[bold]evaluating[/] {escape(name)}")  # paths may hold [brackets]
         policy = TorchSimPolicy(torch_checkpoint, bundle, options.threads) if torch_checkpoint else None
-        summaries = run_sim(bundle, replace(options, out_dir=options.out_dir / Path(name).name), console, policy=policy)
+        summaries = run_sim(
+            bundle, replace(options, out_dir=options.out_dir / Path(name).name), console, policy=policy, label=f"eval {Path(name).name}"
+        )
         per_task: dict[str, dict] = {}
         for s in summaries:
             row = per_task.setdefault(s["task"], {"successes": 0, "episodes": 0, "experts": {}})

@@ -3,9 +3,10 @@
 The loop only copies the physics state (a few hundred floats) into a queue;
 a background thread owns its own MjData and renderer, re-renders the three
 cameras side by side with the task and step drawn on, and encodes the frames
-with OpenCV. A full queue drops the frame (counted in ``dropped``) instead of
-ever blocking the loop. The file is written under a temporary name and moved
-into place when the recorder closes.
+as H.264 in yuv420p, which browsers play (`kinrt_edge.data.video`, PyAV). A full
+queue drops the frame (counted in ``dropped``) instead of ever blocking the
+loop. The file is written under a temporary name and moved into place when the
+recorder closes.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import mujoco
 import numpy as np
 
 from kinrt_edge.core.errors import ConfigError
+from kinrt_edge.data.video import VideoError, VideoWriter
 from kinrt_edge.sim.render import CameraRenderer
 
 _HEADER = 22  # pixels of caption above the camera views
@@ -42,11 +44,11 @@ class VideoRecorder:
         self.camera_names, self.fps, self.size = tuple(camera_names), float(fps), int(size)
         # Opened here, not in the writer thread: a file that cannot be written is refused before the run, not after it.
         self._width, self._height = self.size * len(self.camera_names), self.size + _HEADER
-        self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (self._width, self._height))
-        if not self._writer.isOpened():
-            self._writer.release()
+        try:
+            self._writer = VideoWriter(self._tmp, self.fps, self._width, self._height)
+        except VideoError as err:
             self._tmp.unlink(missing_ok=True)
-            raise ConfigError(f"--record {self.path}: OpenCV cannot write an mp4 video there; choose a path you can write to")
+            raise ConfigError(f"--record {self.path}: {err}") from None
         self.frames = 0
         self.dropped = 0
         self._queue: queue.Queue = queue.Queue(maxsize=max_queue)
@@ -80,7 +82,6 @@ class VideoRecorder:
                 views = renderer.render(data)
                 frame = np.zeros((height, width, 3), np.uint8)
                 frame[_HEADER:] = np.concatenate([views[c] for c in self.camera_names], axis=1)  # (S, 3S, 3)
-                frame = cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
                 cv2.putText(frame, caption, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
                 writer.write(frame)
                 self.frames += 1
@@ -89,7 +90,13 @@ class VideoRecorder:
             while self._queue.get() is not None:  # drain so that close() returns
                 pass
         finally:
-            writer.release()
+            if self._error is None:
+                try:
+                    writer.close()  # flushes the encoder and writes the index
+                except BaseException as err:
+                    self._error = err
+            else:
+                writer.abort()
             if renderer is not None:
                 renderer.close()
 

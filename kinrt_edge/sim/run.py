@@ -25,6 +25,7 @@ from kinrt_edge.runtime.executor import ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.safety import SafetyLayer
 from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim
+from kinrt_edge.sim.progress import episode_bar
 from kinrt_edge.sim.recorder import VideoRecorder
 
 
@@ -63,7 +64,9 @@ def task_prompts(manifest, options: SimRunOptions) -> dict[str, str]:
     return prompts
 
 
-def run_sim(bundle: Path | None, options: SimRunOptions, console: Console | None = None, policy=None) -> list[dict]:
+def run_sim(
+    bundle: Path | None, options: SimRunOptions, console: Console | None = None, policy=None, label: str = "run --sim"
+) -> list[dict]:
     """Run every (task, episode); return the episode summaries (also written as JSON).
 
     ``policy``: any object with the runtime's ``manifest`` and ``infer`` (e.g. the torch policy in
@@ -80,9 +83,12 @@ def run_sim(bundle: Path | None, options: SimRunOptions, console: Console | None
     video_error = None
     completed = False
     try:
-        for task in options.tasks:
-            with DIYRobotSim(task, control_hz=control_hz, image_size=manifest.image_size, camera_names=tuple(manifest.camera_names)) as sim:
-                summaries += _run_task(policy, sim, prompts[task], safety, options, control_hz, recorder, console)
+        with episode_bar(console, len(options.tasks) * options.episodes, label) as advance:
+            for task in options.tasks:
+                with DIYRobotSim(
+                    task, control_hz=control_hz, image_size=manifest.image_size, camera_names=tuple(manifest.camera_names)
+                ) as sim:
+                    summaries += _run_task(policy, sim, prompts[task], safety, options, control_hz, recorder, console, advance)
         completed = True
     finally:
         if recorder is not None:
@@ -110,6 +116,7 @@ def _run_task(
     control_hz: float,
     recorder: VideoRecorder | None,
     console: Console,
+    advance=lambda text: None,
 ) -> list[dict]:
     task = sim.task
     budget = options.max_steps or round(task.max_steps * control_hz / DEFAULT_CONTROL_HZ)
@@ -137,6 +144,7 @@ def _run_task(
                 prompt, budget, stop_when=lambda: sim.succeeded, seed=seed, on_step=on_step if recorder is not None else None
             )
             summaries.append(_report(sim, prompt, seed, stats, options, console))
+            advance(f"{task.name} seed {seed} done")
     return summaries
 
 

@@ -1,0 +1,199 @@
+"""The LeRobot dataset layout (v2.1 and v3.0) and how its keys map onto the policy's cameras, state and actions.
+
+Both versions keep ``meta/info.json`` (``codebase_version``, ``fps``, ``features`` {key: {dtype, shape, names}},
+``data_path``, ``video_path``, ``chunks_size``):
+
+* v2.1: one parquet and one mp4 per camera per episode (``data/chunk-000/episode_000000.parquet``,
+  ``videos/chunk-000/<camera key>/episode_000000.mp4``), ``meta/episodes.jsonl``, ``meta/tasks.jsonl`` and
+  ``meta/episodes_stats.jsonl``;
+* v3.0: many episodes per parquet (``data/chunk-000/file-000.parquet``) and per mp4, concatenated
+  (``videos/<camera key>/chunk-000/file-000.mp4``); ``meta/episodes/chunk-000/file-000.parquet`` says where each
+  episode lies (``dataset_from_index``/``dataset_to_index`` rows, ``videos/<key>/from_timestamp``/``to_timestamp``),
+  ``meta/tasks.parquet`` holds the instructions and ``meta/stats.json`` the dataset's statistics.
+
+Frames carry ``observation.state``, ``action``, ``timestamp``, ``frame_index``, ``episode_index``, ``index`` and
+``task_index`` columns. Key mapping (`LeRobotKeys`): each dataset camera whose last name part is a policy camera
+or one of the DIYRobot's (``observation.images.cam_high`` -> ``base_0_rgb``, `kinrt_edge.core.joints.CAMERA_ALIASES`)
+maps by itself; state and action are ``observation.state`` and ``action``; vectors are taken in the policy's joint
+order. Units: ``auto`` reads the ``unit`` this project's writer records on the state feature, else degrees (the
+DIYRobot's recorder writes absolute degrees); ``deg`` and ``rad`` force it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from kinrt_edge.core.joints import CAMERA_ALIASES, CAMERA_NAMES, NUM_JOINTS
+from kinrt_edge.data.dataset import DatasetError
+
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+V21_EPISODES, V21_TASKS, V21_EPISODES_STATS = "meta/episodes.jsonl", "meta/tasks.jsonl", "meta/episodes_stats.jsonl"
+VERSIONS = ("v2.1", "v3.0")
+UNITS = ("auto", "deg", "rad")
+IMAGE_DTYPES = ("video", "image")
+# Columns every LeRobot frame carries besides the features (LeRobot's DEFAULT_FEATURES).
+INDEX_FEATURES = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+
+
+@dataclass(frozen=True)
+class LeRobotKeys:
+    """Which dataset keys feed the policy: cameras (dataset key -> policy camera; empty: by name), state, action, units."""
+
+    cameras: dict[str, str] = field(default_factory=dict)
+    state: str = "observation.state"
+    action: str = "action"
+    units: str = "auto"
+
+
+@dataclass(frozen=True)
+class ResolvedKeys:
+    cameras: dict[str, str]  # policy camera -> dataset key
+    state: str
+    action: str
+    scale: float  # dataset unit -> radians
+    units: str  # what the dataset's vectors were read as: deg or rad
+
+
+def parse_camera_map(specs: list[str] | None) -> dict[str, str]:
+    """``DATASET_KEY=CAMERA`` options -> {dataset key: policy camera}, the camera a policy name or a DIYRobot alias."""
+    out: dict[str, str] = {}
+    for spec in specs or []:
+        key, sep, camera = spec.partition("=")
+        camera = CAMERA_ALIASES.get(camera.strip(), camera.strip())
+        if not sep or not key.strip() or camera not in CAMERA_NAMES:
+            raise DatasetError(
+                f"--lerobot-camera {spec!r}: give DATASET_KEY=CAMERA with CAMERA one of {', '.join(CAMERA_NAMES)} "
+                f"(or {', '.join(CAMERA_ALIASES)}), e.g. observation.images.cam_high=base_0_rgb"
+            )
+        out[key.strip()] = camera
+    return out
+
+
+def is_lerobot(root: Path) -> bool:
+    return (root / INFO_PATH).is_file()
+
+
+def read_info(root: Path) -> dict:
+    path = root / INFO_PATH
+    try:
+        info = json.loads(path.read_text())
+        version, features = info["codebase_version"], info["features"]
+        float(info["fps"])
+        info["data_path"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise DatasetError(f"{path} is not a LeRobot info.json ({type(err).__name__}: {err})") from None
+    if version not in VERSIONS:
+        raise DatasetError(
+            f"{root} is a LeRobot {version} dataset; this reader takes {' and '.join(VERSIONS)} "
+            "(convert it with LeRobot's converter to v3.0)"
+        )
+    if not isinstance(features, dict):
+        raise DatasetError(f"{path}: features is not a mapping")
+    return info
+
+
+def _describe(features: dict) -> str:
+    return ", ".join(f"{k} ({v.get('dtype')} {list(v.get('shape', []))})" for k, v in features.items() if k not in INDEX_FEATURES)
+
+
+def camera_keys(info: dict) -> list[str]:
+    return [k for k, v in info["features"].items() if v.get("dtype") in IMAGE_DTYPES]
+
+
+def resolve_keys(info: dict, keys: LeRobotKeys, root: Path) -> ResolvedKeys:
+    """Check the mapping against the dataset's features; one error names what is missing and what the dataset has."""
+    features = info["features"]
+    have = _describe(features)
+    for what, key, option in (("state", keys.state, "--lerobot-state"), ("action", keys.action, "--lerobot-action")):
+        if key not in features:
+            raise DatasetError(f"{root}: the {what} key {key!r} is not in the dataset (it has: {have}); name it with {option} KEY")
+        shape = tuple(features[key].get("shape", ()))
+        if shape != (NUM_JOINTS,):
+            raise DatasetError(
+                f"{root}: {key!r} has shape {list(shape)}, the policy's {what} has {NUM_JOINTS} joints; "
+                f"name a {NUM_JOINTS}-D key with {option} KEY (the dataset has: {have})"
+            )
+    images = camera_keys(info)
+    mapping: dict[str, str] = {}
+    for key, camera in keys.cameras.items():
+        if key not in images:
+            raise DatasetError(
+                f"{root}: --lerobot-camera names {key!r}, which is not a camera of the dataset (its cameras: {images or 'none'})"
+            )
+        mapping[camera] = key
+    for key in images:
+        name = key.rsplit(".", 1)[-1]
+        camera = CAMERA_ALIASES.get(name, name)
+        if key not in keys.cameras and camera in CAMERA_NAMES and camera not in mapping:
+            mapping[camera] = key
+    missing = [c for c in CAMERA_NAMES if c not in mapping]
+    if missing:
+        raise DatasetError(
+            f"{root}: no dataset camera for the policy's {', '.join(missing)} (the dataset's cameras: {images or 'none'}); "
+            "map them with --lerobot-camera DATASET_KEY=CAMERA"
+        )
+    units = keys.units
+    if units not in UNITS:
+        raise DatasetError(f"units {units!r}: choose one of {', '.join(UNITS)}")
+    if units == "auto":
+        units = features[keys.state].get("unit", "deg")
+        if units not in ("deg", "rad"):
+            raise DatasetError(f"{root}: {keys.state!r} records the unit {units!r}; pass --units deg or --units rad")
+    return ResolvedKeys(
+        cameras={c: mapping[c] for c in CAMERA_NAMES},
+        state=keys.state,
+        action=keys.action,
+        scale=math.pi / 180.0 if units == "deg" else 1.0,
+        units=units,
+    )
+
+
+def to_policy_stats(stats: dict, keys: ResolvedKeys) -> dict[str, dict[str, np.ndarray]]:
+    """The dataset's statistics of state and action, in radians: {"state"|"action": {mean, std, min, max[, q01, q99]}}."""
+    out = {}
+    for name, key in (("state", keys.state), ("action", keys.action)):
+        entry = stats.get(key)
+        if not entry:
+            continue
+        # mean, quantiles and extremes scale with the unit; so does std (a spread), never shifted
+        converted = {k: np.asarray(v, dtype=np.float64).reshape(-1) * keys.scale for k, v in entry.items() if k != "count"}
+        if all(v.shape == (NUM_JOINTS,) for v in converted.values()) and {"mean", "std"} <= set(converted):
+            out[name] = {k: v.astype(np.float32) for k, v in converted.items()}
+    return out
+
+
+def aggregate_episode_stats(per_episode: list[dict]) -> dict:
+    """v2.1's per-episode stats -> dataset stats (count-weighted mean and pooled variance, min of mins, max of maxes)."""
+    out: dict[str, dict[str, np.ndarray]] = {}
+    keys = set().union(*(s.keys() for s in per_episode)) if per_episode else set()
+    for key in keys:
+        entries = [s[key] for s in per_episode if key in s and {"mean", "std", "count"} <= set(s[key])]
+        if not entries:
+            continue
+        counts = np.array([float(np.asarray(e["count"]).reshape(-1)[0]) for e in entries])
+        means = np.stack([np.asarray(e["mean"], np.float64) for e in entries])
+        stds = np.stack([np.asarray(e["std"], np.float64) for e in entries])
+        w = (counts / counts.sum()).reshape(-1, *([1] * (means.ndim - 1)))
+        mean = (w * means).sum(0)
+        var = (w * (stds**2 + (means - mean) ** 2)).sum(0)
+        out[key] = {"mean": mean, "std": np.sqrt(var), "count": np.array([counts.sum()])}
+        if all("min" in e and "max" in e for e in entries):
+            out[key]["min"] = np.min([np.asarray(e["min"]) for e in entries], axis=0)
+            out[key]["max"] = np.max([np.asarray(e["max"]) for e in entries], axis=0)
+    return out

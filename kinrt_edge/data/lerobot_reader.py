@@ -1,0 +1,238 @@
+"""A LeRobot v2.1 / v3.0 dataset (parquet + mp4) read as demonstrations: the same view `cluster` and `train` use.
+
+`LeRobotDemoDataset` is a `DemoDataset`: episodes, frames, action chunks and the frame table work as for this
+project's own format. Vectors are converted to radians (`lerobot_format.LeRobotKeys.units`), camera frames are
+decoded with PyAV and brought to ``image_size`` with the runtime's resize-with-pad, and ``stats`` holds the
+dataset's own statistics (``meta/stats.json``, or v2.1's ``episodes_stats.jsonl`` pooled) in the policy's units.
+The layout is documented in `kinrt_edge.data.lerobot_format`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import OrderedDict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from kinrt_edge.core.joints import CAMERA_NAMES
+from kinrt_edge.core.tasks import DEMO_PROMPTS, PROMPTS
+from kinrt_edge.core.transforms import resize_with_pad
+from kinrt_edge.data import lerobot_format as fmt
+from kinrt_edge.data.dataset import DatasetError, DatasetMeta, DemoDataset, Episode, EpisodeInfo, check_episode
+from kinrt_edge.data.video import VideoError, read_video
+
+_TASK_OF_PROMPT = {p: t for prompts in (DEMO_PROMPTS, PROMPTS) for t, p in prompts.items()}  # the sim's prompts -> task names
+MAX_RADIANS = 2 * np.pi + 0.5  # a joint beyond this read as radians was most likely recorded in degrees
+
+
+def _vectors(table: pa.Table, key: str, path: Path) -> np.ndarray:
+    column = table.column(key).combine_chunks()
+    if pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or pa.types.is_large_list(column.type):
+        values = column.flatten().to_numpy(zero_copy_only=False)
+        return values.reshape(len(column), -1).astype(np.float64)
+    raise DatasetError(f"{path}: column {key!r} is {column.type}, expected a list of numbers per frame")
+
+
+def _scalar(table: pa.Table, key: str) -> np.ndarray:
+    return table.column(key).to_numpy()
+
+
+class LeRobotDemoDataset(DemoDataset):
+    """Read-only demonstrations from a LeRobot dataset folder (local; nothing is downloaded)."""
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        *,
+        keys: fmt.LeRobotKeys | None = None,
+        image_size: int | None = None,
+        include_failed: bool = False,
+        cache_episodes: int = 8,
+    ):
+        self.root = Path(root)
+        self.info = fmt.read_info(self.root)
+        self.version = self.info["codebase_version"]
+        self.keys = fmt.resolve_keys(self.info, keys or fmt.LeRobotKeys(), self.root)
+        features = self.info["features"]
+        shapes = {tuple(features[self.keys.cameras[c]].get("shape", ())) for c in CAMERA_NAMES}
+        native = next(iter(shapes))
+        if image_size is None and len(shapes) == 1 and len(native) == 3 and native[0] == native[1]:
+            image_size = int(native[0])  # square cameras of one size: kept as they are
+        self._image_size = image_size
+        self._tables: OrderedDict[Path, pa.Table] = OrderedDict()
+        self.tasks_by_index = self._read_tasks()
+        episodes, self._locations = self._read_episodes()
+        meta = DatasetMeta(control_hz=float(self.info["fps"]), image_size=int(image_size or 0), cameras=CAMERA_NAMES)
+        self._show(meta, episodes, include_failed, cache_episodes)
+        self.stats = fmt.to_policy_stats(self._read_stats(), self.keys) or None
+
+    # ------------------------------------------------------------------------------------------------ metadata
+
+    def _jsonl(self, relative: str) -> list[dict]:
+        path = self.root / relative
+        if not path.is_file():
+            raise DatasetError(f"{self.root} is a LeRobot {self.version} dataset without {relative}; the dataset is incomplete")
+        try:
+            return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        except json.JSONDecodeError as err:
+            raise DatasetError(f"{path} is malformed ({err})") from None
+
+    def _parquet(self, relative: str | Path, columns: list[str] | None = None) -> pa.Table:
+        path = self.root / relative
+        if not path.is_file():
+            raise DatasetError(f"{path} is missing; the LeRobot dataset at {self.root} is incomplete")
+        try:
+            return pq.read_table(path, columns=columns)
+        except (OSError, pa.ArrowException, KeyError) as err:
+            raise DatasetError(f"{path} is unreadable ({type(err).__name__}: {err})") from None
+
+    def _read_tasks(self) -> dict[int, str]:
+        if self.version == "v2.1":
+            return {int(t["task_index"]): str(t["task"]) for t in self._jsonl(fmt.V21_TASKS)}
+        table = self._parquet(fmt.TASKS_PATH)
+        text = next((n for n in table.column_names if n != "task_index"), None)  # "task" or pandas' index column
+        if text is None or "task_index" not in table.column_names:
+            raise DatasetError(f"{self.root / fmt.TASKS_PATH} has no task column (columns: {table.column_names})")
+        return dict(zip(map(int, _scalar(table, "task_index")), map(str, table.column(text).to_pylist())))
+
+    def _read_episodes(self) -> tuple[list[EpisodeInfo], dict[int, dict]]:
+        rows = self._jsonl(fmt.V21_EPISODES) if self.version == "v2.1" else self._v30_episode_rows()
+        episodes, locations = [], {}
+        chunks_size = int(self.info.get("chunks_size", 1000))
+        for row in sorted(rows, key=lambda r: int(r["episode_index"])):
+            index = int(row["episode_index"])
+            tasks = list(row.get("tasks") or [])
+            prompt = str(tasks[0]) if tasks else ""
+            if self.version == "v2.1":
+                location = {"data": self.info["data_path"].format(episode_chunk=index // chunks_size, episode_index=index)}
+            else:
+                location = {"data": fmt.DATA_PATH.format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))}
+            location["row"] = row
+            locations[index] = location
+            episodes.append(
+                EpisodeInfo(
+                    index=index,
+                    file=location["data"],
+                    task=str(row.get("kinrt/task") or _TASK_OF_PROMPT.get(prompt, prompt)),
+                    prompt=prompt,
+                    seed=int(row["kinrt/seed"]) if row.get("kinrt/seed") is not None else index,
+                    success=bool(row["kinrt/success"]) if row.get("kinrt/success") is not None else True,
+                    num_frames=int(row["length"]),
+                )
+            )
+        if not episodes:
+            raise DatasetError(f"{self.root} lists no episodes")
+        return episodes, locations
+
+    def _v30_episode_rows(self) -> list[dict]:
+        files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        if not files:
+            raise DatasetError(f"{self.root} is a LeRobot v3.0 dataset without meta/episodes/chunk-*/file-*.parquet; it is incomplete")
+        rows = []
+        for path in files:
+            table = self._parquet(path.relative_to(self.root))
+            table = table.select([n for n in table.column_names if not n.startswith("stats/")])  # the stats: meta/stats.json
+            rows += table.to_pylist()
+        return rows
+
+    def _read_stats(self) -> dict:
+        path = self.root / fmt.STATS_PATH
+        if path.is_file():
+            try:
+                return json.loads(path.read_text())
+            except json.JSONDecodeError as err:
+                raise DatasetError(f"{path} is malformed ({err})") from None
+        if self.version == "v2.1" and (self.root / fmt.V21_EPISODES_STATS).is_file():
+            return fmt.aggregate_episode_stats([e.get("stats", {}) for e in self._jsonl(fmt.V21_EPISODES_STATS)])
+        return {}
+
+    # ------------------------------------------------------------------------------------------------ episodes
+
+    def _table(self, relative: str) -> pa.Table:
+        path = self.root / relative
+        if path not in self._tables:  # a v3.0 file holds many episodes: read it once, keep the last two
+            columns = [self.keys.state, self.keys.action, "episode_index", "frame_index"]
+            columns += [self.keys.cameras[c] for c in CAMERA_NAMES if self.info["features"][self.keys.cameras[c]]["dtype"] == "image"]
+            self._tables[path] = self._parquet(relative, columns=columns)
+            if len(self._tables) > 2:
+                self._tables.popitem(last=False)
+        return self._tables[path]
+
+    def _read(self, info: EpisodeInfo, images: bool) -> Episode:
+        location = self._locations[info.index]
+        table = self._table(location["data"])
+        rows = table.filter(pc.equal(table.column("episode_index"), info.index))
+        order = np.argsort(_scalar(rows, "frame_index"), kind="stable")
+        if len(order) != info.num_frames:
+            raise DatasetError(
+                f"{self.root / location['data']} holds {len(order)} frames of episode {info.index}, the metadata lists "
+                f"{info.num_frames}; the dataset is inconsistent"
+            )
+        state = _vectors(rows, self.keys.state, self.root / location["data"])[order] * self.keys.scale
+        actions = _vectors(rows, self.keys.action, self.root / location["data"])[order] * self.keys.scale
+        if self.keys.units == "rad" and np.abs(state).max(initial=0.0) > MAX_RADIANS:
+            raise DatasetError(
+                f"{self.root}: episode {info.index}'s {self.keys.state!r} reaches {np.abs(state).max():.1f}, too far for radians; "
+                "if the dataset is in degrees pass --units deg"
+            )
+        frames = {c: self._frames(c, info, location, rows, order) for c in CAMERA_NAMES} if images else {}
+        episode = Episode(
+            images=frames,
+            state=state.astype(np.float32),
+            actions=actions.astype(np.float32),
+            task=info.task,
+            prompt=info.prompt,
+            seed=info.seed,
+            success=info.success,
+        )
+        check_episode(episode, self.meta, check_images=images)
+        return episode
+
+    def _frames(self, camera: str, info: EpisodeInfo, location: dict, rows: pa.Table, order: np.ndarray) -> np.ndarray:
+        key = self.keys.cameras[camera]
+        if not self._image_size:
+            raise DatasetError(
+                f"{self.root}: the cameras are not square of one size ({key}: {self.info['features'][key].get('shape')}); "
+                "give the image size the policy takes (training passes its preset's)"
+            )
+        size = self._image_size
+        fit = lambda f: f if f.shape == (size, size, 3) else resize_with_pad(f, size)  # per frame, as it is decoded
+        if self.info["features"][key]["dtype"] == "image":  # PNG/JPEG bytes in the parquet
+            cells = rows.column(key).to_pylist()
+            frames = np.stack([fit(self._decode_image(cells[i], key, info)) for i in order])
+        else:
+            frames = self._video_frames(key, info, location["row"], fit)
+        if len(frames) != info.num_frames:
+            raise DatasetError(
+                f"{self.root}: camera {key!r} has {len(frames)} frames for episode {info.index}, which has {info.num_frames}"
+            )
+        return frames
+
+    def _decode_image(self, cell: dict | None, key: str, info: EpisodeInfo) -> np.ndarray:
+        image = cv2.imdecode(np.frombuffer(cell["bytes"], np.uint8), cv2.IMREAD_COLOR) if cell and cell.get("bytes") else None
+        if image is None:
+            raise DatasetError(f"{self.root}: episode {info.index}, camera {key!r}: a frame holds no decodable image bytes")
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+    def _video_frames(self, key: str, info: EpisodeInfo, row: dict, fit) -> np.ndarray:
+        if self.version == "v2.1":
+            chunk = info.index // int(self.info.get("chunks_size", 1000))
+            path = self.root / self.info["video_path"].format(episode_chunk=chunk, video_key=key, episode_index=info.index)
+            start, end = 0.0, None
+        else:
+            try:
+                chunk, file = int(row[f"videos/{key}/chunk_index"]), int(row[f"videos/{key}/file_index"])
+                start, end = float(row[f"videos/{key}/from_timestamp"]), float(row[f"videos/{key}/to_timestamp"])
+            except (KeyError, TypeError) as err:
+                raise DatasetError(f"{self.root}: episode {info.index} does not say where its {key!r} video is ({err})") from None
+            path = self.root / self.info.get("video_path", fmt.VIDEO_PATH).format(video_key=key, chunk_index=chunk, file_index=file)
+        try:
+            return read_video(path, start, end, transform=fit)
+        except VideoError as err:
+            raise DatasetError(f"{self.root}: episode {info.index}, camera {key!r}: {err}") from None

@@ -1,0 +1,110 @@
+"""The DIYRobot's TCP policy protocol: frames, and arrays and images inside JSON.
+
+A message is a 4-byte big-endian length, then that many bytes of UTF-8 JSON. Arrays travel as
+``{"__numpy_array__": true, "data": base64 of the raw bytes, "dtype": "float32", "shape": [14]}`` (the KinRT host
+code's encoding) or as plain lists of numbers; an image as such an array (uint8, CHW or HWC) or as a base64 string of
+a JPEG or PNG file (the DIYRobot's client sends JPEG). Requests and replies::
+
+    {"cmd": "predict", "obs": {"images": {"cam_high": ..., ...}, "state": [14 numbers], "prompt": "..."}}
+        -> {"ok": true, "actions": {"__numpy_array__": ...} (H, 14), "expert", "router_probs", "server_timing", ...}
+    {"cmd": "metadata"} -> {"ok": true, "metadata": {...}}     {"cmd": "ping"} -> {"ok": true}
+    anything that cannot be served -> {"ok": false, "error": "<what is wrong>"}
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import struct
+
+import cv2
+import numpy as np
+
+from kinrt_edge.core.errors import ObservationError
+
+HEADER = struct.Struct(">I")
+ARRAY_TAG = "__numpy_array__"
+JSON_KINDS = "biuf"
+
+
+def frame(message: dict) -> bytes:
+    body = json.dumps(message, default=_to_json, allow_nan=False).encode()
+    return HEADER.pack(len(body)) + body
+
+
+def _to_json(obj):
+    if isinstance(obj, np.ndarray):
+        return encode_array(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot send a {type(obj).__name__}")
+
+
+def encode_array(array: np.ndarray) -> dict:
+    array = np.ascontiguousarray(array)
+    return {ARRAY_TAG: True, "data": base64.b64encode(array.tobytes()).decode(), "dtype": array.dtype.name, "shape": list(array.shape)}
+
+
+def decode_array(obj: dict, key: str) -> np.ndarray:
+    try:
+        dtype = np.dtype(obj.get("dtype"))
+        data = base64.b64decode(obj.get("data", ""), validate=True)
+    except (TypeError, ValueError, binascii.Error):
+        raise ObservationError(f"{key}: an array needs a numpy 'dtype' and base64 'data', got dtype {obj.get('dtype')!r}") from None
+    shape = obj.get("shape")
+    if (
+        dtype.kind not in JSON_KINDS
+        or not isinstance(shape, list)
+        or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)
+    ):
+        raise ObservationError(f"{key}: an array needs a numeric dtype and a list of sizes as shape, got {dtype} {shape!r}")
+    if int(np.prod(shape, dtype=object)) * dtype.itemsize != len(data):
+        raise ObservationError(
+            f"{key}: an array of shape {tuple(shape)} and dtype {dtype} needs {int(np.prod(shape)) * dtype.itemsize} bytes, got {len(data)}"
+        )
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def decode_image_file(text: str, key: str) -> np.ndarray:
+    """base64 JPEG/PNG -> uint8 (H, W, 3) RGB."""
+    try:
+        raw = base64.b64decode(text, validate=True)
+    except (ValueError, binascii.Error):
+        raise ObservationError(f"{key}: expected a base64 JPEG or a {ARRAY_TAG} array; the text is not base64") from None
+    image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
+    if image is None:
+        raise ObservationError(f"{key}: the base64 data is not a JPEG or PNG image OpenCV can decode ({len(raw)} bytes)")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def decode_observation(obs) -> dict:
+    """JSON observation -> the map ``serving.request.parse_request`` checks (arrays and images as numpy)."""
+    if not isinstance(obs, dict):
+        raise ObservationError(f"obs: expected a map of observation keys (images, state, prompt), got {type(obs).__name__}")
+    out = {}
+    for key, value in obs.items():
+        if key == "images" and isinstance(value, dict):
+            value = {name: _image(v, f"images.{name}") for name, v in value.items()}
+        elif isinstance(value, dict) and value.get(ARRAY_TAG):
+            value = decode_array(value, key)
+        out[key] = value
+    return out
+
+
+def _image(value, key: str):
+    if isinstance(value, str):
+        return decode_image_file(value, key)
+    if isinstance(value, dict) and value.get(ARRAY_TAG):
+        return decode_array(value, key)
+    return value  # anything else is refused by the request check, naming the key
+
+
+def parse_message(body: bytes) -> dict:
+    try:
+        message = json.loads(body)
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ObservationError(f"the message is not UTF-8 JSON ({err})") from None
+    if not isinstance(message, dict) or not isinstance(message.get("cmd"), str):
+        raise ObservationError('a message is a JSON object with "cmd" (predict, metadata or ping)')
+    return message

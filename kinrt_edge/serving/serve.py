@@ -1,0 +1,61 @@
+"""``kinrt-edge serve [BUNDLE]``: a bundle's policy behind openpi's websocket protocol or the DIYRobot's TCP one."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console
+from rich.markup import escape
+
+from kinrt_edge.core.errors import ConfigError
+from kinrt_edge.runtime.bundle import resolve_bundle
+from kinrt_edge.runtime.policy import Policy
+from kinrt_edge.serving.runner import serve_forever
+from kinrt_edge.serving.service import PolicyService
+from kinrt_edge.serving.tcp_server import TcpPolicyServer
+from kinrt_edge.serving.websocket_server import DEFAULT_MAX_MESSAGE_BYTES, WebsocketPolicyServer
+
+PROTOCOLS = {"openpi": WebsocketPolicyServer, "diyrobot-tcp": TcpPolicyServer}
+
+
+@dataclass(frozen=True)
+class ServeOptions:
+    host: str = "0.0.0.0"
+    port: int = 8000
+    protocol: str = "openpi"
+    units: str = "rad"
+    threads: int | None = None
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+
+
+def make_server(policy, options: ServeOptions):
+    if options.protocol not in PROTOCOLS:
+        raise ConfigError(f"--protocol {options.protocol}: choose {' or '.join(PROTOCOLS)}")
+    return PROTOCOLS[options.protocol](PolicyService(policy, options.units), options.max_message_bytes)
+
+
+def serve(bundle: Path | None, options: ServeOptions, console: Console) -> None:
+    """Load and verify the bundle, then serve until Ctrl-C."""
+    bundle_dir = resolve_bundle(bundle)
+    policy = Policy.load(bundle_dir, threads=options.threads)
+    server = make_server(policy, options)
+    m = policy.manifest
+    scheme = "ws" if options.protocol == "openpi" else "tcp"
+
+    def ready(port: int) -> None:
+        console.print(
+            f"serving {escape(str(bundle_dir))} ({m.num_experts} experts, H={m.horizon}, {m.control_hz:g} Hz, units {options.units}) "
+            f"on {scheme}://{escape(options.host)}:{port} ({options.protocol}); Ctrl-C stops"
+        )
+
+    try:
+        serve_forever(server, options.host, options.port, ready)
+    except KeyboardInterrupt:
+        console.print("stopped (Ctrl-C)")
+    except OSError as err:  # the port is taken, the address is not this machine's, ...
+        raise ConfigError(
+            f"cannot listen on {options.host}:{options.port} ({err.strerror or err}); choose another --port or --host"
+        ) from None
+    finally:
+        server.service.close()

@@ -1,0 +1,89 @@
+"""The served policy, shared by both wire protocols: the metadata sent on connect, and one inference at a time.
+
+Every connection's requests go through one single-thread worker: inferences never overlap (ONNX Runtime already
+uses the cores for one), and requests are run in the order they arrived, whichever client sent them. The reply is the
+policy's output in the client's units plus openpi's ``server_timing``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from kinrt_edge import __version__
+from kinrt_edge.core.errors import KinRTError
+from kinrt_edge.core.joints import CAMERA_ALIASES
+from kinrt_edge.serving.request import UNITS, from_bundle_units, parse_request
+
+log = logging.getLogger("kinrt_edge.serving")
+SERVER_NAME = "kinrt-edge"  # metadata["server"]: how a remote executor tells this server from a plain openpi one
+
+
+class RequestError(Exception):
+    """A request that got an error reply; the connection and the server go on."""
+
+
+def server_metadata(manifest, units: str) -> dict:
+    """What a remote executor needs to drive a robot with this policy (kinrt_edge/runtime/remote_policy.py)."""
+    rtc = None if manifest.rtc is None else {"method": str(manifest.rtc["method"]), "max_delay": int(manifest.rtc["max_delay"])}
+    return {
+        "server": SERVER_NAME,
+        "version": __version__,
+        "joint_names": list(manifest.joint_names),
+        "camera_names": list(manifest.camera_names),
+        "camera_aliases": {alias: slot for alias, slot in CAMERA_ALIASES.items() if slot in manifest.camera_names},
+        "horizon": int(manifest.horizon),
+        "action_dim": int(manifest.action_dim),
+        "robot_dim": int(manifest.robot_dim),
+        "control_hz": float(manifest.control_hz),
+        "image_size": int(manifest.image_size),
+        "max_tokens": int(manifest.max_tokens),
+        "rtc": rtc,
+        "max_delay": 0 if rtc is None else rtc["max_delay"],
+        "units": units,
+        "task_prompts": dict(manifest.task_prompts or {}),
+    }
+
+
+class PolicyService:
+    def __init__(self, policy, units: str = "rad"):
+        if units not in UNITS:
+            raise KinRTError(f"--units {units}: choose rad (the bundle's own) or deg (state in and actions out in degrees)")
+        self.policy, self.units = policy, units
+        self.metadata = server_metadata(policy.manifest, units)
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-serve")
+
+    def infer(self, obs, submitted: float | None = None) -> dict:
+        """One request -> the reply map (runs in the worker); ``RequestError`` with one clear message otherwise."""
+        started = time.perf_counter()
+        try:
+            request = parse_request(obs, self.policy.manifest, self.units)
+            t0 = time.perf_counter()
+            out = self.policy.infer(request.images, request.prompt, request.state, seed=request.seed, committed=request.committed)
+            infer_ms = (time.perf_counter() - t0) * 1e3
+        except KinRTError as err:
+            raise RequestError(str(err)) from None
+        except Exception as err:  # a request no check foresaw must not take the server down
+            log.exception("request failed")
+            raise RequestError(f"internal error on this request ({type(err).__name__}: {str(err)[:300]}); the server goes on") from None
+        timing = {"infer_ms": infer_ms}
+        if submitted is not None:
+            timing["queue_ms"] = (started - submitted) * 1e3  # waiting behind other clients' inferences
+        return {
+            "actions": from_bundle_units(out.actions, self.units),
+            "expert": int(out.expert),
+            "router_probs": np.asarray(out.router_probs, np.float32),
+            "policy_timing": {k: float(v) for k, v in out.timings_ms.items()},
+            "masked_cameras": request.masked_cameras,
+            "server_timing": timing,
+        }
+
+    async def infer_async(self, obs) -> dict:
+        return await asyncio.get_running_loop().run_in_executor(self._worker, self.infer, obs, time.perf_counter())
+
+    def close(self) -> None:
+        self._worker.shutdown(wait=True)

@@ -1,0 +1,83 @@
+"""The DIYRobot's TCP policy protocol (``serve --protocol diyrobot-tcp``; the wire is in ``diyrobot_wire``).
+
+Every request gets one reply, in order; a bad request gets ``{"ok": false, "error": ...}`` and the connection goes
+on. Only a frame longer than ``max_message_bytes`` ends its connection (after the error reply): its body is never
+read, so the stream cannot be resynchronized.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+
+from kinrt_edge.core.errors import ObservationError
+from kinrt_edge.serving.diyrobot_wire import HEADER, decode_observation, frame, parse_message
+from kinrt_edge.serving.service import PolicyService, RequestError
+from kinrt_edge.serving.websocket_server import DEFAULT_MAX_MESSAGE_BYTES
+
+log = logging.getLogger("kinrt_edge.serving")
+
+
+class TcpPolicyServer:
+    protocol = "diyrobot-tcp"
+
+    def __init__(self, service: PolicyService, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+        self.service, self.max_message_bytes = service, max_message_bytes
+        self._server: asyncio.Server | None = None
+        self._writers: set[asyncio.StreamWriter] = set()
+
+    async def start(self, host: str, port: int) -> int:
+        self._server = await asyncio.start_server(self._handle, host, port)
+        return self._server.sockets[0].getsockname()[1]
+
+    async def stop(self) -> None:
+        if self._server is not None:
+            self._server.close()
+            for writer in list(self._writers):
+                writer.close()
+            await self._server.wait_closed()
+
+    async def _reply(self, message: dict) -> dict:
+        cmd = message["cmd"]
+        if cmd == "ping":
+            return {"ok": True}
+        if cmd == "metadata":
+            return {"ok": True, "metadata": self.service.metadata}
+        if cmd != "predict":
+            raise RequestError(f'unknown cmd {cmd!r}; send "predict", "metadata" or "ping"')
+        if "obs" not in message:
+            raise RequestError('"predict" needs "obs": {"images": ..., "state": ..., "prompt": ...}')
+        return {"ok": True, **await self.service.infer_async(decode_observation(message["obs"]))}
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self._writers.add(writer)
+        prev_total_ms = None
+        try:
+            while True:
+                try:
+                    (length,) = HEADER.unpack(await reader.readexactly(HEADER.size))
+                except asyncio.IncompleteReadError:
+                    return  # the client hung up between messages
+                start = time.perf_counter()
+                if length > self.max_message_bytes:
+                    error = f"a message of {length} bytes is over this server's limit of {self.max_message_bytes}; closing"
+                    writer.write(frame({"ok": False, "error": error}))
+                    await writer.drain()
+                    return
+                body = await reader.readexactly(length)
+                try:
+                    reply = await self._reply(parse_message(body))
+                except (ObservationError, RequestError) as err:
+                    reply = {"ok": False, "error": str(err)}
+                if "server_timing" in reply and prev_total_ms is not None:
+                    reply["server_timing"]["prev_total_ms"] = prev_total_ms
+                writer.write(frame(reply))
+                await writer.drain()
+                if "server_timing" in reply:
+                    prev_total_ms = (time.perf_counter() - start) * 1e3
+        except (ConnectionError, asyncio.IncompleteReadError) as err:
+            log.info("client disconnected (%s)", err)
+        finally:
+            self._writers.discard(writer)
+            writer.close()

@@ -1,0 +1,76 @@
+"""openpi's websocket policy protocol, served by the edge runtime: an unmodified openpi-client talks to it.
+
+    connect ws://HOST:PORT        <- the metadata map (msgpack), once
+    -> observation (msgpack-numpy) <- {"actions": (H, D), ..., "server_timing": {"infer_ms", "prev_total_ms" after the first}}
+    GET /healthz                  <- 200 "OK" (plain HTTP, no websocket)
+
+A request that cannot be served is answered with one text frame ``"error: <what is wrong>"`` (openpi-client raises it
+as a RuntimeError) and the connection stays open for the next one; openpi's own server closes it instead. A message
+above ``max_message_bytes`` is refused by the websocket layer itself: the connection is closed with code 1009
+("message too big") and the server goes on.
+"""
+
+from __future__ import annotations
+
+import http
+import logging
+import time
+
+import websockets
+from websockets.asyncio.server import Server, ServerConnection, serve
+
+from kinrt_edge.core.errors import ObservationError
+from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
+from kinrt_edge.serving.service import PolicyService, RequestError
+
+log = logging.getLogger("kinrt_edge.serving")
+DEFAULT_MAX_MESSAGE_BYTES = 64 << 20  # four 640x480 cameras in a request are under 4 MiB
+
+
+def _health_check(connection: ServerConnection, request):
+    if request.path == "/healthz":
+        return connection.respond(http.HTTPStatus.OK, "OK\n")
+    return None  # anything else: the websocket handshake
+
+
+class WebsocketPolicyServer:
+    protocol = "openpi"
+
+    def __init__(self, service: PolicyService, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+        self.service, self.max_message_bytes = service, max_message_bytes
+        self._server: Server | None = None
+
+    async def start(self, host: str, port: int) -> int:
+        """Listen; returns the port (0 picks a free one)."""
+        self._server = await serve(
+            self._handle, host, port, compression=None, max_size=self.max_message_bytes, process_request=_health_check
+        )
+        return self._server.sockets[0].getsockname()[1]
+
+    async def stop(self) -> None:
+        if self._server is not None:
+            self._server.close()  # closes the open connections too (1001 going away)
+            await self._server.wait_closed()
+
+    async def _handle(self, ws: ServerConnection) -> None:
+        peer = ws.remote_address
+        log.info("client %s connected", peer)
+        prev_total_ms = None
+        try:
+            await ws.send(packb(self.service.metadata))
+            while True:
+                message = await ws.recv()
+                start = time.perf_counter()
+                try:
+                    if isinstance(message, str):
+                        raise RequestError("send the observation as a binary msgpack frame, not text")
+                    reply = await self.service.infer_async(unpackb(message))
+                except (ObservationError, RequestError) as err:
+                    await ws.send(f"error: {err}")
+                    continue
+                if prev_total_ms is not None:  # openpi's figure: the previous request, receive to sent
+                    reply["server_timing"]["prev_total_ms"] = prev_total_ms
+                await ws.send(packb(reply))
+                prev_total_ms = (time.perf_counter() - start) * 1e3
+        except websockets.ConnectionClosed as closed:
+            log.info("client %s disconnected (%s)", peer, closed)
