@@ -393,7 +393,13 @@ def bench_cmd(
     ),
     probes: bool = typer.Option(True, help="Cold start and peak RSS in subprocesses (--no-probes skips them)."),
     spin: bool = typer.Option(
-        False, help="Idle worker threads spin (each library's default) instead of blocking (the runtime's default), for every backend."
+        False,
+        help="ONNX Runtime's idle threads spin (its default) instead of blocking (the runtime's default); torch's: --torch-policies.",
+    ),
+    torch_policies: Optional[str] = typer.Option(
+        None,
+        help="torch thread policies to measure, each in its own process, comma-separated: passive (OMP_WAIT_POLICY=PASSIVE), "
+        "default (libgomp's), single (1 thread); default: all three. torch's figures and ratios are the fastest's.",
     ),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the whole report (schema: kinrt_edge/bench/schema.py)."),
 ):
@@ -408,6 +414,7 @@ def bench_cmd(
     if json_out:
         check_output_file(json_out, "--json")  # before the benchmark, not after it
     omp_wait_policy = runner.thread_wait_policy(spin)  # before anything loads torch
+    measured_policies = runner.parse_torch_policies(torch_policies)  # refused before anything is made or run
     wanted = None
     if backends:
         wanted = [b.strip() for b in backends.split(",") if b.strip()]
@@ -435,6 +442,7 @@ def bench_cmd(
             probes=probes,
             spinning=spin,
             omp_wait_policy=omp_wait_policy,
+            torch_policies=measured_policies,
         )
         result = runner.run(spec, progress=status.update)
     bench_report.print_report(result, Console())

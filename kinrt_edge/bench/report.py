@@ -32,6 +32,9 @@ def print_report(report: dict, console: Console) -> None:
         parts = ", ".join(f"{name} {b.get('safety_rejected', 0)}/{b['stages']['safety']['n']}" for name, b in checked.items())
         console.print(f"safety: SafetyLayer.check of each chunk, timed after the inference (not in the end to end); rejected {parts}")
 
+    if "torch_policies" in report:
+        print_torch_policies(report["torch_policies"], console)
+
     table = Table(title=f"machine limit: sgemm peak {report['sgemm_peak_gflops']:.0f} GFLOP/s; memory and cold start")
     for col in ("backend", "prefix GFLOP/s", "of peak", "denoise step GFLOP/s", "of peak", "cold start ms", "peak RSS MiB"):
         table.add_column(col, justify="right" if col != "backend" else "left")
@@ -80,6 +83,31 @@ def print_report(report: dict, console: Console) -> None:
         x = report["extrapolated"]
         parts = ", ".join(f"{n} {v['e2e_ms'] / 1e3:.1f} s" for n, v in x["backends"].items())
         console.print(f"extrapolated to {x['depth']} layers (ViT {x['vit_depth']}), by FLOPs, NOT measured: {parts}")
+
+
+def print_torch_policies(tp: dict, console: Console) -> None:
+    """Every torch thread policy of the run, the fastest (the one the torch ratios use) marked."""
+    table = Table(title="torch thread policies, each in its own process, same rounds (ms: p50 / p95 / p99); torch = the fastest")
+    for col in ("policy", "OMP_WAIT_POLICY, threads", "end to end", "prefix", "denoise", "torch/ort", "torch/ort-int8"):
+        table.add_column(col, justify="right" if col.startswith(("end", "prefix", "denoise", "torch")) else "left")
+    for name, v in tp["variants"].items():
+        child = v["child"]  # as the worker process itself saw them
+        as_run = f"{child['omp_wait_policy'] or 'unset'}, {child['torch_threads']}"
+        table.add_row(
+            f"[bold]{name} *[/]" if name == tp["best"] else name,
+            as_run,
+            _pct(v["e2e_ms"]),
+            _pct(v["stages"]["prefix"]),
+            _pct(v["stages"]["denoise"]),
+            _ratio(v, "torch/ort"),
+            _ratio(v, "torch/ort-int8"),
+        )
+    console.print(table)
+    console.print(f"* torch at its best: [bold]{tp['best']}[/] (lowest end-to-end p50); the torch rows and ratios above and below are its")
+
+
+def _ratio(variant: dict, pair: str) -> str:
+    return f"{variant['ratios'][pair]['e2e_p50']:.2f}x" if pair in variant["ratios"] else "-"
 
 
 def _pct(p: dict) -> str:

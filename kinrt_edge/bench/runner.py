@@ -1,7 +1,8 @@
 """The benchmark itself: every backend on the same observations, interleaved, after warm-up.
 
 Order of work in one run:
-  1. load every backend here (and refuse backends that are not the same model);
+  1. load every backend (ONNX Runtime here; torch once per thread policy, each in a worker process of its
+     own, torch_variants.py) and refuse backends that are not the same model;
   2. sgemm peak (subprocess, BLAS threads fixed); cold start and peak RSS per backend, and of the
      bundle with one vs all experts (one subprocess each, so no figure contaminates another);
   3. warm up, then `iters` rounds in which each backend infers
@@ -11,6 +12,11 @@ Order of work in one run:
      its own, not part of the end-to-end figure, which stays the policy's latency);
   4. fidelity against the reference backend on those observations (plus extra untimed ones);
   5. sgemm peak again (the machine is shared: the better of the two is the peak).
+
+torch is compared at its best: the report's "torch" backend (and every torch/... ratio) is the torch
+policy with the lowest end-to-end p50 in this run; every policy's figures stand beside it in
+`torch_policies`. On a shared machine the policies differ by up to 8x from run to run, and which one
+wins changes with the load, so only the fastest of the same run makes a fair verdict.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import numpy as np
 from kinrt_edge.bench import fidelity, flops, stats
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.bench.probe import THREAD_ENV
+from kinrt_edge.bench.torch_variants import DESCRIBE, TORCH_POLICIES, TorchWorker, parse_policies, policy_env
 from kinrt_edge.core.errors import ConfigError, KinRTError
 from kinrt_edge.core.joints import NUM_JOINTS
 from kinrt_edge.plugins import training_side
@@ -37,7 +44,7 @@ from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.safety import SafetyLayer
 
 BACKENDS = ("torch", "ort", "ort-int8")  # also the order of the ratios: slower-expected first
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: torch is the fastest of several thread policies (torch_policies)
 # Fidelity: each backend against the first present of these references.
 REFERENCES = {"ort": ("torch",), "ort-int8": ("ort", "torch"), "torch": ()}
 
@@ -55,25 +62,26 @@ class BenchSpec:
     full_depth: tuple[int, int] | None = None  # (MoT layers, ViT layers) to extrapolate to
     probes: bool = True  # subprocess figures (cold start, RSS); tests may turn them off for speed
     spinning: bool = False  # idle pool threads spin (each library's default) or block (the runtime's default)
-    omp_wait_policy: str = "default"  # what thread_wait_policy() returned
+    omp_wait_policy: str = "default"  # what thread_wait_policy() returned (reported when torch is not timed)
     safety: bool = True  # time SafetyLayer.check on every timed chunk (the "safety" stage)
+    torch_policies: tuple[str, ...] = TORCH_POLICIES  # torch_variants.py; each its own worker process
 
 
 def thread_wait_policy(spinning: bool) -> str:
-    """Give torch's OpenMP pool the same idle behaviour as the runtime's: blocking unless `spinning`.
-
-    Idle threads spinning or blocking changes both backends a lot, in opposite directions on a
-    quiet and on a busy machine (BENCHMARKS.md), so the bench never compares one spinning
-    against one blocking: with `spinning` each library keeps its default (both spin when idle),
-    without it ORT's pool blocks (the runtime's default) and libgomp waits passively. libgomp
-    reads OMP_WAIT_POLICY once, when torch loads it, so the bench command calls this first; an
-    OMP_WAIT_POLICY set by the user is kept. Returns the policy in force, for the report.
+    """OMP_WAIT_POLICY of this process's own torch (the exports and int8 variants the bench makes): passive
+    unless `spinning`, an OMP_WAIT_POLICY set by the user kept. The timed torch runs in worker processes with
+    each policy's own environment (torch_variants.py), which this does not touch. Returns the policy in force.
     """
     if "torch" in sys.modules:  # too late: libgomp has read its environment
         return f"{os.environ.get('OMP_WAIT_POLICY', 'default')} (torch was loaded before the bench could set it)"
     if not spinning:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     return os.environ.get("OMP_WAIT_POLICY", "default")
+
+
+def parse_torch_policies(text: str | None) -> tuple[str, ...]:
+    """`--torch-policies`: the torch thread policies to measure (default all, TORCH_POLICIES); ConfigError on a bad name."""
+    return parse_policies(text)
 
 
 def load_backend(name: str, path: Path, threads: int, steps: int, spinning: bool = False):
@@ -86,8 +94,26 @@ def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> 
     names = [n for n in BACKENDS if n in spec.paths]
     if not names:
         raise ConfigError(f"no backend to run; choose from {list(BACKENDS)}")
-    progress("loading the backends")
-    policies = {name: load_backend(name, spec.paths[name], spec.threads, spec.steps, spec.spinning) for name in names}
+    if "torch" in names and not spec.torch_policies:
+        raise ConfigError(f"the torch backend needs at least one thread policy; choose from {', '.join(TORCH_POLICIES)}")
+    policies = {}  # timed name ("torch:passive", "ort", ...) -> policy
+    try:
+        for name in names:
+            if name == "torch":
+                for tp in spec.torch_policies:
+                    progress(f"loading torch ({tp}, worker process)")
+                    policies[f"torch:{tp}"] = TorchWorker(tp, spec.paths["torch"], spec.threads, spec.steps)
+            else:
+                progress(f"loading {name}")
+                policies[name] = load_backend(name, spec.paths[name], spec.threads, spec.steps, spec.spinning)
+        return _run(spec, names, policies, progress)
+    finally:
+        for policy in policies.values():
+            if isinstance(policy, TorchWorker):
+                policy.close()
+
+
+def _run(spec: BenchSpec, names: list[str], policies: dict, progress: Callable[[str], None]) -> dict:
     cfg, steps, cameras, state_stats, action_stats = _common_model(policies)  # refuse to compare different models
     obs = lambda i: observation(i, cameras, state_stats, spec.seed)
     load_average = os.getloadavg()
@@ -98,7 +124,12 @@ def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> 
     if spec.probes:
         for name in names:
             progress(f"cold start and peak RSS of {name} (subprocess)")
-            probes[name] = probe_load(name, spec.paths[name], spec.threads, "all", spec.steps, spec.spinning)
+            env, threads = None, spec.threads
+            if name == "torch":  # cold start and memory hardly depend on the wait policy: the first policy's
+                env, threads = policy_env(spec.torch_policies[0], spec.threads)
+            probes[name] = probe_load(name, spec.paths[name], threads, "all", spec.steps, spec.spinning, env)
+            if name == "torch":
+                probes[name]["torch_policy"] = spec.torch_policies[0]
         if "ort" in names:
             probes["ort:one_expert"] = probe_load("ort", spec.paths["ort"], spec.threads, "one", spec.steps, spec.spinning)
 
@@ -112,31 +143,53 @@ def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> 
                 timed_safety_check(safety, out.actions, o.state)
     e2e, stage_ms, outputs, rejected = timed_rounds(policies, obs, spec.iters, progress, safety)
 
+    prefix_f, step_f = flops.prefix_flops(cfg), flops.denoise_step_flops(cfg)
+    timed = {}
+    for name in policies:
+        st = {stage: stats.summary(v) for stage, v in stage_ms[name].items() if stage != "total"}
+        timed[name] = {
+            "path": str(spec.paths[name.split(":")[0]]),
+            "e2e_ms": stats.summary(e2e[name]),
+            "stages": st,
+            "_prefix_gflops": prefix_f / (st["prefix"]["p50"] * 1e-3) / 1e9,
+            "_step_gflops": step_f / (st["denoise_per_step"]["p50"] * 1e-3) / 1e9,
+        }
+        if safety is not None:
+            timed[name]["safety_rejected"] = rejected[name]
+    best = None
+    if "torch" in names:  # the verdict's torch: the lowest end-to-end p50 of this run
+        best = min(spec.torch_policies, key=lambda tp: timed[f"torch:{tp}"]["e2e_ms"]["p50"])
+        for key in (e2e, stage_ms, outputs, rejected, timed, policies):
+            key["torch"] = key[f"torch:{best}"]
+
     progress("fidelity")
-    fidelity_figures = measure_fidelity(policies, outputs, obs, spec.iters, max(spec.fidelity_samples, spec.iters), action_stats)
+    fidelity_policies = {n: policies[n] for n in names}  # torch: the fastest policy's worker
+    fidelity_outputs = {n: outputs[n] for n in names}
+    fidelity_figures = measure_fidelity(
+        fidelity_policies, fidelity_outputs, obs, spec.iters, max(spec.fidelity_samples, spec.iters), action_stats
+    )
     progress("sgemm peak (again)")
     peaks.append(sgemm_peak(spec.threads, spec.sgemm_size))
     peak = max(p["gflops"] for p in peaks)
 
-    prefix_f, step_f = flops.prefix_flops(cfg), flops.denoise_step_flops(cfg)
+    def backend_entry(name: str) -> dict:
+        t = timed[name]
+        entry = {k: v for k, v in t.items() if not k.startswith("_")}
+        entry.update(
+            prefix_gflops=t["_prefix_gflops"],
+            prefix_fraction_of_peak=t["_prefix_gflops"] / peak,
+            denoise_step_gflops=t["_step_gflops"],
+            denoise_step_fraction_of_peak=t["_step_gflops"] / peak,
+        )
+        return entry
+
     backends = {}
     for name in names:
-        st = {stage: stats.summary(v) for stage, v in stage_ms[name].items() if stage != "total"}
-        prefix_gflops = prefix_f / (st["prefix"]["p50"] * 1e-3) / 1e9
-        step_gflops = step_f / (st["denoise_per_step"]["p50"] * 1e-3) / 1e9
-        backends[name] = {
-            "path": str(spec.paths[name]),
-            "e2e_ms": stats.summary(e2e[name]),
-            "stages": st,
-            "prefix_gflops": prefix_gflops,
-            "prefix_fraction_of_peak": prefix_gflops / peak,
-            "denoise_step_gflops": step_gflops,
-            "denoise_step_fraction_of_peak": step_gflops / peak,
-        }
+        backends[name] = backend_entry(name)
+        if name == "torch":
+            backends[name]["torch_policy"] = best
         if name in probes:
             backends[name].update(cold_start_ms=probes[name]["cold_start_ms"], peak_rss_mb=probes[name]["peak_rss_mb"], probe=probes[name])
-        if safety is not None:
-            backends[name]["safety_rejected"] = rejected[name]
 
     main = "ort" if "ort" in backends else names[0]
     report = {
@@ -150,10 +203,11 @@ def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> 
             "fidelity_samples": max(spec.fidelity_samples, spec.iters),
             "steps": steps,
             "backends": names,
-            "omp_wait_policy": spec.omp_wait_policy,
+            # the policy the reported torch figures ran under (each policy's own: torch_policies)
+            "omp_wait_policy": (policies["torch"].child["omp_wait_policy"] or "default") if best else spec.omp_wait_policy,
             "ort_spinning": spec.spinning,
             "safety": SAFETY_START if safety is not None else "not timed",
-            **_torch_settings(names),
+            **({"torch": policies["torch"].child["torch"], "torch_threads": policies["torch"].child["torch_threads"]} if best else {}),
         },
         "model": {
             "config": cfg,
@@ -168,6 +222,10 @@ def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> 
         "denoise_step_fraction_of_peak": backends[main]["denoise_step_fraction_of_peak"],
         "per_layer": per_layer(backends, cfg),
     }
+    if best is not None:
+        report["torch_policies"] = torch_policy_report(
+            spec, best, policies, outputs, {tp: backend_entry(f"torch:{tp}") for tp in spec.torch_policies}, backends
+        )
     if "ort" in probes:
         one, every = probes["ort:one_expert"]["peak_rss_mb"], probes["ort"]["peak_rss_mb"]
         report["rss_mb"] = {
@@ -179,6 +237,35 @@ def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> 
     if spec.full_depth:
         report["extrapolated"] = extrapolate(backends, cfg, *spec.full_depth)
     return report
+
+
+def torch_policy_report(spec: BenchSpec, best: str, policies: dict, outputs: dict, entries: dict, backends: dict) -> dict:
+    """Every torch policy's figures and its own ratios to the edge backends, beside the fastest (`best`)."""
+    variants = {}
+    for tp, entry in entries.items():
+        worker = policies[f"torch:{tp}"]
+        env, threads = policy_env(tp, spec.threads, base={})
+        others = {n: b for n, b in backends.items() if n != "torch"}
+        ratios = stats.backend_ratios({"torch": entry, **others}, list(BACKENDS))
+        # the same chunks as the fastest policy's (only the threads' summation order may differ)
+        diff = max(
+            float(np.abs(a.normalized_actions - b.normalized_actions).max()) for a, b in zip(outputs[f"torch:{tp}"], outputs["torch"])
+        )
+        variants[tp] = {
+            "describe": DESCRIBE[tp],
+            "env": env,
+            "threads": threads,
+            "child": worker.child,
+            **entry,
+            "ratios": {pair: r for pair, r in ratios.items() if pair.startswith("torch/")},
+            "max_abs_diff_vs_best": diff,
+        }
+    return {
+        "measured": list(spec.torch_policies),
+        "best": best,
+        "chosen_by": "lowest end-to-end p50 of this run; backends.torch and the torch/... ratios are this policy's",
+        "variants": variants,
+    }
 
 
 def timed_rounds(policies: dict, obs, iters: int, progress, safety: SafetyLayer | None = None) -> tuple[dict, dict, dict, dict]:
@@ -197,9 +284,8 @@ def timed_rounds(policies: dict, obs, iters: int, progress, safety: SafetyLayer 
         progress(f"round {i + 1}/{iters}")
         o = obs(i)
         for name in names[i % len(names) :] + names[: i % len(names)]:  # no backend always follows the same one
-            t = time.perf_counter()
-            out = policies[name].infer(o.images, o.prompt, o.state, seed=o.seed)
-            e2e[name].append((time.perf_counter() - t) * 1e3)
+            ms, out = timed_infer(policies[name], o)
+            e2e[name].append(ms)
             for stage, ms in out.timings_ms.items():
                 stage_ms[name].setdefault(stage, []).append(ms)
             outputs[name].append(out)
@@ -208,6 +294,15 @@ def timed_rounds(policies: dict, obs, iters: int, progress, safety: SafetyLayer 
                 stage_ms[name].setdefault("safety", []).append(ms)
                 rejected[name] += int(was_rejected)
     return e2e, stage_ms, outputs, rejected
+
+
+def timed_infer(policy, o) -> tuple[float, object]:
+    """(wall ms around infer, output); a worker process times its own infer, so the pipe is not in the figure."""
+    if isinstance(policy, TorchWorker):
+        return policy.timed_infer(o.images, o.prompt, o.state, seed=o.seed)
+    t = time.perf_counter()
+    out = policy.infer(o.images, o.prompt, o.state, seed=o.seed)
+    return (time.perf_counter() - t) * 1e3, out
 
 
 SAFETY_START = "each chunk checked from the observation's state clipped into the margined joint limits, at rest"
@@ -238,17 +333,13 @@ def timed_safety_check(layer: SafetyLayer, actions: np.ndarray, state: np.ndarra
     return ms, result.rejected
 
 
-def _torch_settings(names: list[str]) -> dict:
-    if "torch" not in names:
-        return {}
-    return training_side("the torch backend").torch_settings()
-
-
 def _common_model(policies: dict) -> tuple:
     """Config, steps and the transforms' inputs all backends share; refuse to compare different models."""
     described = {}
     for name, p in policies.items():
-        if name == "torch":
+        if isinstance(p, TorchWorker):
+            described[name] = (p.cfg, p.steps, tuple(p.camera_names), p.state_stats, p.action_stats)
+        elif name == "torch":  # an in-process TorchPolicy (load_backend)
             cfg, steps = p.cfg.to_dict(), p.steps
             described[name] = (cfg, steps, tuple(p.cfg.camera_names), p.ckpt.state_stats, p.ckpt.action_stats)
         else:
@@ -315,9 +406,9 @@ def sgemm_peak(threads: int, size: int) -> dict:
     return _probe(["sgemm", "--threads", str(threads), "--size", str(size)], env)
 
 
-def probe_load(backend: str, path: Path, threads: int, experts: str, steps: int, spinning: bool = False) -> dict:
+def probe_load(backend: str, path: Path, threads: int, experts: str, steps: int, spinning: bool = False, env: dict | None = None) -> dict:
     args = ["load", backend, str(path), "--threads", str(threads), "--experts", experts, "--steps", str(steps)]
-    return _probe(args + (["--spinning"] if spinning else []), dict(os.environ))
+    return _probe(args + (["--spinning"] if spinning else []), dict(os.environ) if env is None else env)
 
 
 def _probe(args: list[str], env: dict) -> dict:

@@ -1,4 +1,4 @@
-"""The JSON schema of `kinrt-edge bench --json` (version 1). BENCHMARKS.md documents each field.
+"""The JSON schema of `kinrt-edge bench --json` (version 2). BENCHMARKS.md documents each field.
 
 All times are milliseconds, memory MiB, rates GFLOP/s. Ratios are quotients of the reported
 p50 figures: ratios["a/b"]["e2e_p50"] = backends[a].e2e_ms.p50 / backends[b].e2e_ms.p50
@@ -8,6 +8,10 @@ stages.safety (when the model commands the robot's 14 joints): SafetyLayer.check
 timed on its own after the inference; it is not part of e2e_ms. safety_rejected: how many of those
 chunks the layer rejected (a rejection is cheap: read the figure with it). settings.safety: how the
 chunks were checked.
+
+Version 2 (version 1 plus): torch runs under several thread policies in one run (torch_policies); backends.torch
+is the fastest of them by end-to-end p50 (backends.torch.torch_policy names it), so ratios["torch/..."] are
+against torch at its best; torch_policies.variants.<policy> holds each policy's figures and ratios beside it.
 """
 
 from __future__ import annotations
@@ -20,6 +24,24 @@ _PCT = {
 }
 _NUM = {"type": "number", "minimum": 0}
 _BACKEND_NAME = {"enum": ["torch", "ort", "ort-int8"]}
+_TORCH_POLICY = {"enum": ["passive", "default", "single"]}
+_RATIOS = {
+    "type": "object",
+    "patternProperties": {
+        "^(torch|ort|ort-int8)/(torch|ort|ort-int8)$": {
+            "type": "object",
+            "required": ["e2e_p50"],
+            "additionalProperties": {"type": "number", "exclusiveMinimum": 0},
+        }
+    },
+    "additionalProperties": False,
+}
+_STAGES = {
+    "type": "object",
+    "required": ["preprocess", "prefix", "route", "denoise", "denoise_per_step", "postprocess"],
+    "properties": {"safety": _PCT},
+    "additionalProperties": _PCT,
+}
 
 SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -39,7 +61,7 @@ SCHEMA = {
         "per_layer",
     ],
     "properties": {
-        "schema_version": {"const": 1},
+        "schema_version": {"const": 2},
         "machine": {"type": "object", "required": ["cpu", "logical_cpus", "onnxruntime", "date", "load_average"]},
         "settings": {
             "type": "object",
@@ -69,12 +91,8 @@ SCHEMA = {
                 ],
                 "properties": {
                     "e2e_ms": _PCT,
-                    "stages": {
-                        "type": "object",
-                        "required": ["preprocess", "prefix", "route", "denoise", "denoise_per_step", "postprocess"],
-                        "properties": {"safety": _PCT},
-                        "additionalProperties": _PCT,
-                    },
+                    "stages": _STAGES,
+                    "torch_policy": _TORCH_POLICY,
                     "safety_rejected": {"type": "integer", "minimum": 0},
                     "cold_start_ms": _NUM,
                     "peak_rss_mb": _NUM,
@@ -85,16 +103,33 @@ SCHEMA = {
                 },
             },
         },
-        "ratios": {
+        "ratios": _RATIOS,
+        "torch_policies": {
             "type": "object",
-            "patternProperties": {
-                "^(torch|ort|ort-int8)/(torch|ort|ort-int8)$": {
+            "required": ["measured", "best", "chosen_by", "variants"],
+            "properties": {
+                "measured": {"type": "array", "items": _TORCH_POLICY, "minItems": 1, "uniqueItems": True},
+                "best": _TORCH_POLICY,
+                "chosen_by": {"type": "string"},
+                "variants": {
                     "type": "object",
-                    "required": ["e2e_p50"],
-                    "additionalProperties": {"type": "number", "exclusiveMinimum": 0},
-                }
+                    "minProperties": 1,
+                    "propertyNames": _TORCH_POLICY,
+                    "additionalProperties": {
+                        "type": "object",
+                        "required": ["env", "threads", "child", "e2e_ms", "stages", "ratios"],
+                        "properties": {
+                            "env": {"type": "object", "additionalProperties": {"type": "string"}},
+                            "threads": {"type": "integer", "minimum": 1},
+                            "child": {"type": "object", "required": ["torch_threads", "omp_wait_policy", "pid"]},
+                            "e2e_ms": _PCT,
+                            "stages": _STAGES,
+                            "ratios": _RATIOS,
+                            "max_abs_diff_vs_best": _NUM,
+                        },
+                    },
+                },
             },
-            "additionalProperties": False,
         },
         "prefix_fraction_of_peak": _NUM,
         "denoise_step_fraction_of_peak": _NUM,
@@ -121,6 +156,9 @@ SCHEMA = {
         "per_layer": {"type": "object", "additionalProperties": {"type": "object", "required": ["prefix_ms", "denoise_step_ms"]}},
         "extrapolated": {"type": "object", "required": ["depth", "vit_depth", "method", "backends"]},
     },
+    # a report with torch says which thread policy its torch figures are, and shows the others
+    "if": {"required": ["backends"], "properties": {"backends": {"required": ["torch"]}}},
+    "then": {"required": ["torch_policies"], "properties": {"backends": {"properties": {"torch": {"required": ["torch_policy"]}}}}},
 }
 
 
