@@ -17,8 +17,12 @@ and their quotient; memory studies run each variant in its own subprocess. The s
     unrolled       T Euler steps unrolled in one graph vs one session call per step (needs --checkpoint; step_graph.py)
   sharing.py
     sharing        expert sessions sharing the bundle's common weights (add_initializer) vs not: RSS and speed
+  merged_experts.py (opt-in: only with --only merged_experts; 12 RSS subprocesses, ~12 min at paper widths)
+    merged_experts one session for all experts: the expert graphs merged under If(expert == k): RSS, speed, parity
   profile.py
     profile        ORT's per-op profile of the prefix and expert graphs: where the time goes (not a comparison)
+  fusions.py (opt-in: not in a full run, only with --only fusions; ~20 rewritten graphs per graph)
+    fusions        ORT's transformer optimizer and our RMSNorm/rotary/attention fusions: op counts, parity, speed
 
 timing.py holds what they share: interleaved timing, the Inputs (one observation's feeds), open_session.
 Each study's docstring lists the keys it returns. A timed comparison returns `ms` (name -> stats.summary of its
@@ -30,7 +34,9 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from export.studies.fusions import study_fusions
 from export.studies.graph_forms import study_ffn, study_unrolled
+from export.studies.merged_experts import study_merged_experts
 from export.studies.profile import study_profile
 from export.studies.session import study_io_binding, study_opt_level, study_saved_model
 from export.studies.sharing import study_sharing
@@ -52,16 +58,18 @@ STUDIES: dict[str, Callable[..., dict]] = {
     "sharing": study_sharing,
     "profile": study_profile,
 }
+# run only when named (--only): not part of a full run
+OPT_IN: dict[str, Callable[..., dict]] = {"fusions": study_fusions, "merged_experts": study_merged_experts}
 
 
 def check_names(names: Iterable[str]) -> list[str]:
     """The study names, in the order given and without repeats; a ConfigError names any unknown one."""
     chosen = list(dict.fromkeys(names))
-    unknown = [n for n in chosen if n not in STUDIES]
+    unknown = [n for n in chosen if n not in STUDIES and n not in OPT_IN]
     if unknown:
-        raise ConfigError(f"unknown studies {unknown}; choose from {', '.join(STUDIES)}")
+        raise ConfigError(f"unknown studies {unknown}; choose from {', '.join([*STUDIES, *OPT_IN])}")
     if not chosen:
-        raise ConfigError(f"no study chosen; choose from {', '.join(STUDIES)}")
+        raise ConfigError(f"no study chosen; choose from {', '.join([*STUDIES, *OPT_IN])}")
     return chosen
 
 
@@ -87,11 +95,11 @@ def run_studies(
     for name in chosen:
         if on_start:
             on_start(name)
-        result = STUDIES[name](bundle=bundle, threads=threads, rounds=rounds, inputs=inputs, checkpoint=checkpoint)
+        result = (STUDIES | OPT_IN)[name](bundle=bundle, threads=threads, rounds=rounds, inputs=inputs, checkpoint=checkpoint)
         report["studies"][name] = result
         if on_result:
             on_result(name, result)
     return report
 
 
-__all__ = ["STUDIES", "Inputs", "check_names", "run_studies"]
+__all__ = ["OPT_IN", "STUDIES", "Inputs", "check_names", "run_studies"]

@@ -8,10 +8,21 @@ import sys
 from pathlib import Path
 
 import export.studies as studies
-from export.studies import STUDIES, check_names, run_studies
+from export.studies import OPT_IN, STUDIES, check_names, run_studies
 from export.studies.sharing import EXPERT_COUNTS, SHARING_VARIANTS, rss_probe
 from kinrt_edge.core.errors import ConfigError, KinRTError
 from kinrt_edge.core.fsio import write_json
+
+
+def print_result(name: str, result: dict) -> None:
+    """A study's result as JSON on stdout; the fusions study's table on stderr too (stdout stays JSON)."""
+    print(json.dumps({name: result}, indent=1, default=float), flush=True)
+    if name == "fusions":
+        from rich.console import Console
+
+        from export.studies.fusions import table
+
+        Console(stderr=True, width=220).print(table(result))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -20,7 +31,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--checkpoint", type=Path, help="the bundle's checkpoint (the unrolled study needs it)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=10)
-    parser.add_argument("--only", default=",".join(STUDIES), help=f"comma-separated studies among {', '.join(STUDIES)}")
+    parser.add_argument(
+        "--only",
+        default=",".join(STUDIES),
+        help=f"comma-separated studies among {', '.join([*STUDIES, *OPT_IN])} (default: all but {', '.join(OPT_IN)})",
+    )
     parser.add_argument("--json", type=Path, help="write the whole report here")
     # the sharing study's subprocess: one peak-RSS probe (see export/studies/sharing.py)
     parser.add_argument("--rss", choices=SHARING_VARIANTS, help=argparse.SUPPRESS)
@@ -44,7 +59,7 @@ def main(argv: list[str] | None = None) -> None:
             rounds=args.rounds,
             checkpoint=args.checkpoint,
             on_start=lambda name: print(f"--- {name}", file=sys.stderr, flush=True),
-            on_result=lambda name, result: print(json.dumps({name: result}, indent=1, default=float), flush=True),
+            on_result=print_result,
         )
     except KinRTError as err:  # a bad bundle or checkpoint: one line, as the kinrt-edge CLI prints it
         sys.exit(f"{parser.prog}: error: {err}")
