@@ -211,8 +211,13 @@ def export_cmd(
         False, help="Replace an existing bundle (only once the new one is complete). Any other non-empty folder or file is refused."
     ),
     parity_samples: int = typer.Option(4, min=1, help="Seeded observations for the torch-vs-ONNX Runtime parity check."),
+    fuse: bool = typer.Option(
+        True, help="Rewrite the graphs into fewer, larger kernels (RMSNorm, rotary, attention; ONNX opset 23). --no-fuse: as traced."
+    ),
     quantize: Optional[QuantizationName] = typer.Option(
-        None, help="int8: write the int8 variant (ONNX Runtime dynamic quantization), checked against fp32."
+        None,
+        help="Write a quantized variant, checked against fp32 (action error <= 2 % of range, router agreement >= 99 %): "
+        "int8 (dynamic), int8-weights or int4 (weight-only, block-wise MatMulNBits). export/quantize.py says more.",
     ),
     tokenizer: Optional[Path] = typer.Option(
         None,
@@ -271,6 +276,7 @@ def export_cmd(
             steps=steps,
             force=force,
             parity_count=parity_samples,
+            fuse=fuse,
             progress=lambda msg: status.update(msg),
             tokenizer=tokenizer,
             prompt_format=prompt_format,
@@ -278,7 +284,7 @@ def export_cmd(
             release_model=True,  # nothing here runs the torch model after parity: free it before ORT loads the graphs
         )
         if quantize:
-            manifest = quantize_bundle(fp32_dir, output, force=force, progress=lambda msg: status.update(msg))
+            manifest = quantize_bundle(fp32_dir, output, method=quantize, force=force, progress=lambda msg: status.update(msg))
     parity = manifest.parity
     console.print(
         f"wrote {output}: prefix + {manifest.num_experts} expert graphs, T={steps}; parity max abs err "
@@ -288,7 +294,7 @@ def export_cmd(
     if quantize:
         f = manifest.fidelity
         console.print(
-            f"int8 vs fp32 on {f['samples']} observations: max abs action error {f['max_abs_err']:.2e} "
+            f"{quantize} vs fp32 on {f['samples']} observations: max abs action error {f['max_abs_err']:.2e} "
             f"({f['max_abs_err_pct_range']:.2f} % of the action range), router agreement {f['router_agreement']:.0%}"
         )
 

@@ -25,7 +25,7 @@ import onnxscript.rewriter
 import torch
 from onnx_ir.passes import common as common_passes
 
-from export import bundle_writer, tokenizer_file
+from export import bundle_writer, fusions, tokenizer_file
 from export.checkpoint import Checkpoint, join_problems, load_checkpoint
 from export.graphs import ExpertGraph, FoldedFFN, PrefixGraph
 from export.parity import check_parity, parity_samples, rtc_spec
@@ -93,15 +93,18 @@ def _swap_expert_weights(model: ir.Model, graph: ExpertGraph, expert: int) -> ir
     return clone
 
 
-def _write_graphs(model, sample, steps: int, digest: str, tmp: Path, progress) -> tuple:
+def _write_graphs(model, sample, steps: int, digest: str, tmp: Path, progress, fuse: bool) -> tuple:
     """Trace the prefix graph and expert 0's, write them and the other experts' into ``tmp``: (prefix spec, expert
-    specs, sharing figures). The graphs' own copies of the weights go when this returns; the torch model's stay."""
+    specs, sharing figures). The graphs' own copies of the weights go when this returns; the torch model's stay.
+    ``fuse``: apply export.fusions to every graph (each expert's after its weights are in: folding reads them)."""
     cfg = model.cfg
+    fused = fusions.fuse if fuse else (lambda m: {})
     prefix_inputs = list(prefix_input_names(cfg.state_mode))
     example = tuple(torch.from_numpy(sample.graph_inputs[n]) for n in prefix_inputs)
     prefix_graph = PrefixGraph(model).eval()
     progress("exporting the prefix graph")
     prefix_ir = to_ir(prefix_graph, example, prefix_inputs, list(PREFIX_OUTPUTS))
+    fused(prefix_ir)
     prefix_ir.metadata_props[CONTRACT_KEY] = digest
     prefix_spec = bundle_writer.graph_spec(prefix_ir, "prefix.onnx")
     bundle_writer.write_graph(prefix_ir, tmp, "prefix")  # written before the next trace: one graph's copies at a time
@@ -116,7 +119,12 @@ def _write_graphs(model, sample, steps: int, digest: str, tmp: Path, progress) -
     experts = max(cfg.num_experts, 1)
     expert_specs = tuple(bundle_writer.graph_spec(expert_ir, f"expert_{e}.onnx") for e in range(experts))  # one graph, k weights
     progress("writing the expert graphs")
-    build = lambda e: expert_ir if e == 0 else _swap_expert_weights(expert_ir, expert_graph, e)  # noqa: E731
+
+    def build(e: int) -> ir.Model:
+        graph = _swap_expert_weights(expert_ir, expert_graph, e) if e > 0 else expert_ir.clone() if fuse else expert_ir
+        fused(graph)
+        return graph
+
     sharing = bundle_writer.write_expert_graphs(build, experts, tmp)
     return prefix_spec, expert_specs, sharing
 
@@ -134,11 +142,13 @@ def export_bundle(
     prompt_format: str | None = None,
     prompt_state_dim: int | None = None,
     release_model: bool = False,
+    fuse: bool = True,
 ) -> Manifest:
     """``tokenizer``: a SentencePiece `.model` file (PaliGemma's) the bundle carries and the runtime prompts with, in
     openpi's ``prompt_format`` (default: the one the model's state_mode takes); None keeps the checkpoint's tokenizer.
     ``release_model``: free the torch model's weights once parity's torch side has run (the model cannot run after;
-    always done for a checkpoint loaded here), so a full-size model and its graphs are never in memory together."""
+    always done for a checkpoint loaded here), so a full-size model and its graphs are never in memory together.
+    ``fuse``: rewrite the graphs into fewer, larger kernels (export.fusions; opset 23); False writes them as traced."""
     out_dir = Path(out_dir)
     bundle_writer.check_target(out_dir, force)  # before loading: refusing must not wait for a large checkpoint
     bundle_writer.remove_stale_staging(out_dir)
@@ -170,7 +180,7 @@ def export_bundle(
     with bundle_writer.staged_bundle(out_dir) as tmp:
         # what the graphs are exported for, sealed into the prefix graph (hashed in the manifest): see contract_digest
         digest = contract_digest(cfg, steps, ckpt.joint_names, ckpt.delta_mask, ckpt.state_stats, ckpt.action_stats, ckpt.tokenizer, rtc)
-        prefix_spec, expert_specs, sharing = _write_graphs(model, samples[0], steps, digest, tmp, progress)
+        prefix_spec, expert_specs, sharing = _write_graphs(model, samples[0], steps, digest, tmp, progress, fuse)
         if tokenizer is not None:  # hashed into the manifest's files with the graphs by write_manifest
             tokenizer_file.copy_into(ckpt.tokenizer, tokenizer, tmp)
         progress(f"checking parity against torch on {len(samples)} seeded observations")

@@ -35,4 +35,6 @@ def export(checkpoint: Path, out_dir: Path, steps: int, progress: Callable[[str]
 
 
 def quantize(bundle: Path, out_dir: Path, progress: Callable[[str], None]) -> Manifest:
-    return quantize_bundle(bundle, out_dir, force=True, progress=progress)
+    """The bench's int8 variant: timed whatever its fidelity, which the bench measures and reports beside it (the
+    gate that refuses to write a variant is export's)."""
+    return quantize_bundle(bundle, out_dir, force=True, progress=progress, max_err_pct_range=float("inf"), min_router_agreement=0.0)

@@ -1,12 +1,18 @@
-"""`kinrt-edge export --quantize int8`: an int8 variant of a bundle, with ONNX Runtime's dynamic quantization.
+"""`kinrt-edge export --quantize METHOD`: a lower-precision variant of a bundle, with ONNX Runtime's quantization tools.
 
-Weights of every matrix product with a constant right-hand side become int8 (per output
-channel, symmetric); activations are quantized per call, so no calibration data is needed.
-Attention products (both sides computed) stay fp32. The graphs keep their names and IO,
-so the runtime loads the variant like any bundle; the manifest says `quantization: "int8"`
-and records the variant's fidelity against the fp32 bundle it came from.
+Methods (QUANTIZATIONS):
+  int8          dynamic: weights of every matrix product with a constant right-hand side int8 (per output channel,
+                symmetric), activations quantized per call and per tensor (uint8); no calibration data needed.
+  int8-weights  weight-only, block-wise (ORT's MatMulNBits, 8 bits, blocks of 32 along the input, symmetric): one
+                scale per 32 weights instead of one per channel; the experts compute in int8 with activations
+                quantized per block of 32 inside the kernel (not per tensor), the prefix in fp32 (ACCURACY_LEVEL).
+  int4          the same with 4-bit weights (half the weight bytes again, coarser).
+Attention products (both sides computed) stay fp32, as do the action in/out projections and the router (keep_fp32).
+The graphs keep their names and IO, so the runtime loads a variant like any bundle; the manifest names the method in
+`quantization` and records the variant's fidelity against the fp32 bundle it came from, which must pass the gate
+(max action error <= 2 % of the action range, router agreement >= 99 %) or nothing is written.
 
-ORT's quantizer only rewrites a MatMul whose weight is an initializer; the exported graphs
+ORT's quantizers only rewrite a MatMul whose weight is an initializer; the exported graphs
 feed some MatMuls through a Transpose of a weight (nn.Linear layout) or through the
 folded FFN's Concat(shared, expert). Both are rewritten first, exactly:
     MatMul(x, Transpose(W))           -> MatMul(x, W^T)             (one W^T, however many steps use it)
@@ -33,16 +39,22 @@ from export import bundle_writer, tokenizer_file
 from kinrt_edge.bench import fidelity
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.core.errors import ExportError
-from kinrt_edge.core.manifest import Manifest, write_manifest
+from kinrt_edge.core.manifest import QUANTIZATIONS, Manifest, write_manifest
 from kinrt_edge.core.paligemma_tokenizer import PaliGemmaTokenizer
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import Policy
 
-QUANTIZATION = "int8"
 QUANTIZED_OPS = ["MatMul"]
-# What `export --quantize int8` holds the variant to (checked against the fp32 bundle).
+# What `export --quantize` holds every variant to (checked against the fp32 bundle).
 MAX_ERR_PCT_RANGE = 2.0
-MIN_ROUTER_AGREEMENT = 0.9  # export refuses a variant that routes clearly differently; the bench reports the exact rate
+MIN_ROUTER_AGREEMENT = 0.99
+BLOCK_SIZE = 32  # weight-only methods: one scale per 32 input rows of each output column
+WEIGHT_BITS = {"int8-weights": 8, "int4": 4}
+# MatMulNBits' accuracy_level per graph: 4 computes in int8 (activations quantized per block, the fast CPU path),
+# 1 in fp32 from the dequantized weights. Measured on the shipped demo bundle (8-bit weights, 64 observations):
+# int8 activations in the prefix flip the router (98.4 %, 2.3 % of the action range), in the experts they do not
+# (100 %, 1.7 %); fp32 compute everywhere gives 1.6 % (BENCHMARKS.md, "Fast precision").
+ACCURACY_LEVEL = {"prefix": 1, "expert": 4}
 
 
 def prepare_for_quantization(model: onnx.ModelProto) -> onnx.ModelProto:
@@ -139,19 +151,31 @@ def keep_fp32(model: onnx.ModelProto, action_dim: int) -> list[str]:
     return keep
 
 
-def quantize_graph(src: Path, dst: Path, action_dim: int) -> ir.Model:
-    """One graph -> its int8 version (written to dst with its own external data, returned as IR)."""
+def quantize_graph(src: Path, dst: Path, action_dim: int, method: str = "int8", graph: str = "expert") -> ir.Model:
+    """One graph ("prefix" or "expert") -> its quantized version by ``method`` (written to dst with its own external
+    data, returned as IR)."""
+    model = prepare_for_quantization(onnx.load(str(src)))
+    for i, node in enumerate(model.graph.node):  # the quantizers address nodes by name
+        node.name = node.name or f"node_{i}"
+    excluded = keep_fp32(model, action_dim)
+    logging.getLogger().setLevel(logging.ERROR)  # the quantizer's "consider pre-processing" advice: done above
+    if method in WEIGHT_BITS:
+        _weight_only(model, dst, WEIGHT_BITS[method], ACCURACY_LEVEL[graph], excluded)
+    else:
+        _dynamic(model, dst, excluded)
+    quantized = ir.load(dst)
+    source_meta = {p.key: p.value for p in onnx.load(str(src), load_external_data=False).metadata_props}
+    quantized.metadata_props.update(source_meta)  # the export's contract seal travels with the graph
+    return quantized
+
+
+def _dynamic(model: onnx.ModelProto, dst: Path, excluded: list[str]) -> None:
     # Imported here: it costs ~14 MiB of RSS, and the latency studies import this module only to
     # prepare graphs (their memory figures in BENCHMARKS.md are measured without it).
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    model = prepare_for_quantization(onnx.load(str(src)))
-    for i, node in enumerate(model.graph.node):  # the quantizer addresses nodes by name
-        node.name = node.name or f"node_{i}"
-    excluded = keep_fp32(model, action_dim)
     prepared = dst.with_name(dst.stem + ".prepared.onnx")
     onnx.save(model, str(prepared), save_as_external_data=True, location=prepared.name + ".data")
-    logging.getLogger().setLevel(logging.ERROR)  # the quantizer's "consider pre-processing" advice: done above
     quantize_dynamic(
         prepared,
         dst,
@@ -162,22 +186,53 @@ def quantize_graph(src: Path, dst: Path, action_dim: int) -> ir.Model:
         use_external_data_format=True,
         extra_options={"MatMulConstBOnly": True},
     )
-    quantized = ir.load(dst)
-    source_meta = {p.key: p.value for p in onnx.load(str(src), load_external_data=False).metadata_props}
-    quantized.metadata_props.update(source_meta)  # the export's contract seal travels with the graph
-    return quantized
+
+
+def _weight_only(model: onnx.ModelProto, dst: Path, bits: int, accuracy_level: int, excluded: list[str]) -> None:
+    from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
+
+    quantizer = MatMulNBitsQuantizer(
+        model,
+        bits=bits,
+        block_size=BLOCK_SIZE,
+        is_symmetric=True,
+        accuracy_level=accuracy_level,
+        nodes_to_exclude=excluded,
+        op_types_to_quantize=tuple(QUANTIZED_OPS),
+    )
+    quantizer.process()
+    quantizer.model.save_model_to_file(str(dst), use_external_data_format=True)
+
+
+def _details(method: str) -> dict:
+    if method in WEIGHT_BITS:
+        return {
+            "tool": f"onnxruntime.quantization.matmul_nbits_quantizer.MatMulNBitsQuantizer (onnxruntime {onnxruntime.__version__})",
+            "weights": f"int{WEIGHT_BITS[method]}, symmetric, blocks of {BLOCK_SIZE} input rows per output column (MatMulNBits)",
+            "activations": "fp32 in and out; inside the kernel the prefix computes in fp32 (accuracy_level 1), the experts in "
+            "int8 with activations quantized per block (accuracy_level 4)",
+            "accuracy_level": ACCURACY_LEVEL,
+        }
+    return {
+        "tool": f"onnxruntime.quantization.quantize_dynamic (onnxruntime {onnxruntime.__version__})",
+        "weights": "int8, symmetric, per output channel",
+        "activations": "uint8, per tensor, computed per call (dynamic)",
+    }
 
 
 def quantize_bundle(
     src: str | Path,
     out_dir: str | Path,
+    method: str = "int8",
     force: bool = False,
     fidelity_samples: int = 16,
     max_err_pct_range: float = MAX_ERR_PCT_RANGE,
     min_router_agreement: float = MIN_ROUTER_AGREEMENT,
     progress: Callable[[str], None] = lambda msg: None,
 ) -> Manifest:
-    """An fp32 bundle -> its int8 variant in `out_dir`, checked against the fp32 bundle before it is moved into place."""
+    """An fp32 bundle -> its ``method`` variant in `out_dir`, checked against the fp32 bundle before it is moved into place."""
+    if method not in QUANTIZATIONS:
+        raise ExportError(f"unknown quantization {method!r}; choose one of {', '.join(QUANTIZATIONS)}")
     out_dir = Path(out_dir)
     bundle_writer.check_target(out_dir, force)  # before verifying the source's sha256s: refusing is instant
     bundle_writer.remove_stale_staging(out_dir)
@@ -188,11 +243,11 @@ def quantize_bundle(
         with tempfile.TemporaryDirectory(dir=tmp.parent, prefix=f".{out_dir.name}.work-") as work:
             D = source.action_dim
             progress("quantizing the prefix graph")
-            prefix_ir = quantize_graph(source.path(source.prefix.file), Path(work) / "prefix.onnx", D)
+            prefix_ir = quantize_graph(source.path(source.prefix.file), Path(work) / "prefix.onnx", D, method, "prefix")
             expert_irs = []
             for k, g in enumerate(source.experts):
                 progress(f"quantizing expert graph {k}")
-                expert_irs.append(quantize_graph(source.path(g.file), Path(work) / f"expert_{k}.onnx", D))
+                expert_irs.append(quantize_graph(source.path(g.file), Path(work) / f"expert_{k}.onnx", D, method, "expert"))
             prefix_spec = bundle_writer.graph_spec(prefix_ir, "prefix.onnx")
             expert_specs = tuple(bundle_writer.graph_spec(m, f"expert_{k}.onnx") for k, m in enumerate(expert_irs))
             _check_same_io(source, prefix_spec, expert_specs)
@@ -201,9 +256,7 @@ def quantize_bundle(
             if isinstance(source.tokenizer, PaliGemmaTokenizer):  # the variant prompts with the same model file
                 tokenizer_file.copy_into(source.tokenizer, source.path(source.tokenizer.file), tmp)
         details = {
-            "tool": f"onnxruntime.quantization.quantize_dynamic (onnxruntime {onnxruntime.__version__})",
-            "weights": "int8, symmetric, per output channel",
-            "activations": "uint8, per tensor, computed per call (dynamic)",
+            **_details(method),
             "ops": QUANTIZED_OPS,
             "kept_fp32": "attention products (no constant side), action in/out projections, the router",
             "source_files": {name: entry.sha256 for name, entry in source.files.items()},
@@ -213,21 +266,21 @@ def quantize_bundle(
             prefix=prefix_spec,
             experts=expert_specs,
             weight_sharing=sharing,
-            quantization=QUANTIZATION,
+            quantization=method,
             quantization_details=details,
             parity={**source.parity, "of": "the fp32 graphs this variant was quantized from"},
         )
         write_manifest(tmp, manifest)
-        progress(f"checking int8 against fp32 on {fidelity_samples} seeded observations")
-        fp32, int8 = Policy.load(source.root), Policy.load(tmp)
+        progress(f"checking {method} against fp32 on {fidelity_samples} seeded observations")
+        fp32, variant = Policy.load(source.root), Policy.load(tmp)
         cameras, state_stats = fp32.manifest.camera_names, fp32.state_stats
         obs = lambda i: observation(i, cameras, state_stats, base_seed=1)
-        figures = fidelity.run_and_compare(int8, fp32, fidelity_samples, obs, fp32.action_stats)
-        del fp32, int8
+        figures = fidelity.run_and_compare(variant, fp32, fidelity_samples, obs, fp32.action_stats)
+        del fp32, variant
         # `not <=`: a NaN error fails the gate
         if not figures["max_abs_err_pct_range"] <= max_err_pct_range or figures["router_agreement"] < min_router_agreement:
             raise ExportError(
-                f"int8 fidelity too low: max abs action error {figures['max_abs_err_pct_range']:.2f} % of the action range "
+                f"{method} fidelity too low: max abs action error {figures['max_abs_err_pct_range']:.2f} % of the action range "
                 f"(limit {max_err_pct_range:g} %), router agreement {figures['router_agreement']:.0%} (limit {min_router_agreement:.0%}); "
                 "serve the fp32 bundle"
             )

@@ -47,6 +47,19 @@ def tiny_bundle(tiny_checkpoint, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def tiny_bundle_unfused(tiny_checkpoint, tmp_path_factory) -> Path:
+    """`kinrt-edge export --no-fuse` of the tiny checkpoint: the graphs as traced, before export/fusions.py."""
+    from typer.testing import CliRunner
+
+    from kinrt_edge.cli import app
+
+    out = tmp_path_factory.mktemp("unfused") / "tiny"
+    result = CliRunner().invoke(app, ["export", str(tiny_checkpoint), "-o", str(out), "--no-fuse"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
 @pytest.fixture
 def no_can_leaks():
     """Fail a test that leaves a virtual CAN bus or a thread open (autouse in the CAN test folders)."""

@@ -122,8 +122,9 @@ def test_memory_one_vs_all_experts(bench_report):
     assert bench_report["backends"]["ort"]["probe"]["experts_loaded"] == 4
 
 
-def test_flops_match_the_onnx_graphs(tiny_bundle):
-    m = load_bundle(tiny_bundle)
+def test_flops_match_the_onnx_graphs(tiny_bundle_unfused):
+    """Against the graphs as traced: the fused ones hide attention's products inside `Attention`."""
+    m = load_bundle(tiny_bundle_unfused)
     assert flops.prefix_flops(m.config.to_dict()) == onnx_matmul_flops(m.path("prefix.onnx"))
     assert flops.denoise_step_flops(m.config.to_dict()) * m.steps == onnx_matmul_flops(m.path("expert_0.onnx"))
 

@@ -34,7 +34,7 @@ def test_version_is_the_package_version():
     [
         (["init-checkpoint", "--preset", "huge", "-o", "{tmp}/ckpt.pt"], "--preset", ["tiny", "demo", "paper"]),
         (["train", "{tmp}", "--routing", "foo", "-o", "{tmp}/ckpt.pt"], "--routing", ["kinrt", "implicit", "dense"]),
-        (["export", "{tmp}/ckpt.pt", "-o", "{tmp}/bundle", "--quantize", "int4"], "--quantize", ["int8"]),
+        (["export", "{tmp}/ckpt.pt", "-o", "{tmp}/bundle", "--quantize", "int2"], "--quantize", ["int8", "int8-weights", "int4"]),
         (
             ["run", "--robot", "virtual", "--can-interface", "bogus", "--prompt", "x", "--out", "{tmp}"],
             "--can-interface",

@@ -37,7 +37,7 @@ def exported(tmp_path_factory):
 @pytest.fixture(scope="module")
 def quantized(tiny_bundle, tmp_path_factory):
     out = tmp_path_factory.mktemp("int8") / "int8"
-    return out, quantize_bundle(tiny_bundle, out, fidelity_samples=4)
+    return out, quantize_bundle(tiny_bundle, out, method="int8-weights", fidelity_samples=4)
 
 
 @pytest.fixture(params=["tiny", "linear", "int8", "shipped"])
@@ -69,7 +69,7 @@ def test_specific_bundles_say_what_they_are(exported, quantized):
     assert _json(exported[0])["config"]["state_mode"] == "linear"
     assert [t["name"] for t in _json(exported[0])["graphs"]["prefix"]["inputs"]][-1] == "state"
     q = _json(quantized[0])
-    assert q["quantization"] == "int8" and q["fidelity"]["samples"] == 4
+    assert q["quantization"] == "int8-weights" and q["fidelity"]["samples"] == 4
     assert resolve_bundle(None) == default_bundle_dir()
 
 

@@ -304,7 +304,7 @@ def test_export_options_refuse_a_bad_tokenizer(sp_checkpoint, tmp_path):
 def test_quantized_variant_carries_the_tokenizer(sp_bundle, tmp_path):
     from export.quantize import quantize_bundle
 
-    manifest = quantize_bundle(sp_bundle, tmp_path / "int8", fidelity_samples=2)
+    manifest = quantize_bundle(sp_bundle, tmp_path / "int8", method="int8-weights", fidelity_samples=2)
     assert manifest.tokenizer == load_bundle(sp_bundle).tokenizer
     assert Policy.load(tmp_path / "int8").transform.tokenizer.file == "paligemma_tokenizer.model"
 

@@ -1,5 +1,5 @@
-"""The kernel-fusion study (`python -m export.studies BUNDLE --only fusions`) on the tiny bundle: every variant it
-times computes the bundle's actions, the rewrites fire once per norm, rotary and attention the graph holds, and a
+"""The kernel-fusion study (`python -m export.studies BUNDLE --only fusions`) on the tiny bundle exported unfused
+(`--no-fuse`): every variant it times computes the bundle's actions, the rewrites fire once per norm, rotary and attention the graph holds, and a
 near-miss pattern is left alone. No timing verdicts: which variant is faster depends on the machine."""
 
 from __future__ import annotations
@@ -23,11 +23,11 @@ THREADS = 2
 
 
 @pytest.fixture(scope="module")
-def fusions(tiny_bundle) -> dict:
+def fusions(tiny_bundle_unfused) -> dict:
     """The study once, one timed round (~30 s on 2 busy cores: ORT's optimizer and ~20 sessions per graph)."""
-    before = {p.name: p.stat().st_mtime_ns for p in tiny_bundle.iterdir()}
-    report = run_studies(tiny_bundle, ["fusions"], threads=THREADS, rounds=1)
-    assert {p.name: p.stat().st_mtime_ns for p in tiny_bundle.iterdir()} == before, "the study wrote into the bundle"
+    before = {p.name: p.stat().st_mtime_ns for p in tiny_bundle_unfused.iterdir()}
+    report = run_studies(tiny_bundle_unfused, ["fusions"], threads=THREADS, rounds=1)
+    assert {p.name: p.stat().st_mtime_ns for p in tiny_bundle_unfused.iterdir()} == before, "the study wrote into the bundle"
     json.dumps(report, allow_nan=False)  # --json writes it as is
     return report["studies"]["fusions"]
 
@@ -66,9 +66,9 @@ def test_op_counts_are_reported(fusions, graph):
     assert g["variants"]["fold+all"]["kernels"] < original["kernels"]  # fewer, larger kernels: the point
 
 
-def test_rewrites_fire_once_per_pattern(fusions, tiny_bundle):
+def test_rewrites_fire_once_per_pattern(fusions, tiny_bundle_unfused):
     """Per Euler step the expert graph has 2 norms per layer + the final one, 2 rotaries and 1 attention per layer."""
-    m = load_bundle(tiny_bundle, verify=False)
+    m = load_bundle(tiny_bundle_unfused, verify=False)
     depth, steps = m.config.depth, m.steps
     v = fusions["expert"]["variants"]
     assert v["rmsnorm"]["matches"] == {"rmsnorm": (2 * depth + 1) * steps}

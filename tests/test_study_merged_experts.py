@@ -1,4 +1,4 @@
-"""The one-session-for-all-experts study (`python -m export.studies BUNDLE --only merged_experts`) on the tiny bundle:
+"""The one-session-for-all-experts study (`python -m export.studies BUNDLE --only merged_experts`) on the tiny bundle exported `--no-fuse`:
 every merged form computes each expert graph's actions for its expert index, and the report holds the RSS and
 latency figures BENCHMARKS.md quotes. No timing or memory verdicts: they depend on the machine and the widths."""
 
@@ -16,12 +16,12 @@ TIMED = [f"{form}{sfx}" for form in MERGED_FORMS for sfx in ("", NO_PREPACK)]
 
 
 @pytest.fixture(scope="module")
-def merged(tiny_bundle) -> dict:
+def merged(tiny_bundle_unfused) -> dict:
     """The study once (its 12 RSS subprocesses dominate: ~35 s on 2 cores)."""
-    before = sorted(p.name for p in tiny_bundle.iterdir())
-    report = run_studies(tiny_bundle, ["merged_experts"], threads=THREADS, rounds=ROUNDS)
-    assert sorted(p.name for p in tiny_bundle.iterdir()) == before, "the study wrote into the bundle"
-    load_bundle(tiny_bundle, verify=True)  # and altered no file
+    before = sorted(p.name for p in tiny_bundle_unfused.iterdir())
+    report = run_studies(tiny_bundle_unfused, ["merged_experts"], threads=THREADS, rounds=ROUNDS)
+    assert sorted(p.name for p in tiny_bundle_unfused.iterdir()) == before, "the study wrote into the bundle"
+    load_bundle(tiny_bundle_unfused, verify=True)  # and altered no file
     return report["studies"]["merged_experts"]
 
 
@@ -44,9 +44,9 @@ def test_returns_its_documented_keys(merged):
     }
 
 
-def test_every_form_matches_each_expert_graph(merged, tiny_bundle):
+def test_every_form_matches_each_expert_graph(merged, tiny_bundle_unfused):
     """For each expert index the merged graph gives expert_k.onnx's actions, and the index does choose."""
-    m = load_bundle(tiny_bundle, verify=False)
+    m = load_bundle(tiny_bundle_unfused, verify=False)
     assert merged["forms"] == list(MERGED_FORMS)
     for form in MERGED_FORMS:
         assert 0.0 <= merged["parity_max_abs_diff"][form] <= PARITY_TOLERANCE, form
@@ -78,6 +78,6 @@ def test_latency_figures_are_the_p50_ratios(merged):
         assert ratio == pytest.approx(expected, rel=1e-12), variant
 
 
-def test_unknown_form_is_refused(tiny_bundle, tmp_path):
+def test_unknown_form_is_refused(tiny_bundle_unfused, tmp_path):
     with pytest.raises(ValueError, match="unknown form 'nope'"):
-        build_merged(tiny_bundle, "nope", tmp_path)
+        build_merged(tiny_bundle_unfused, "nope", tmp_path)

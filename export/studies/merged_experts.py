@@ -20,6 +20,9 @@ keeps that measurement). Forms (MERGED_FORMS):
           expert k's half; no Concat, so nothing shared is copied per expert.
   site-nested  site with the nested chain.
 
+The forms rewrite the expert graphs as traced: run the study on a `kinrt-edge export --no-fuse` bundle (the fused
+graphs' folded constants break the split form's Concat lookup; not ported).
+
 Peak RSS needs a fresh process per variant: `study_merged_experts` runs
 `python -m export.studies.merged_experts BUNDLE --graphs DIR --variant V`, which prints `rss_probe`'s result.
 """

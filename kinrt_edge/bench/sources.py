@@ -25,7 +25,13 @@ def classify(paths: list[Path]) -> dict[str, Path]:
     found: dict[str, Path] = {}
     for path in paths:
         if path.is_dir():
-            kind = "int8" if read_manifest(path).quantization == "int8" else "fp32"
+            quantization = read_manifest(path).quantization
+            if quantization not in (None, "int8"):
+                raise ConfigError(
+                    f"{path} is quantized as {quantization}; bench compares torch, fp32 and dynamic int8: pass the fp32 bundle, "
+                    f"and time the {quantization} one with python -m kinrt_edge.bench.bundle_chunk"
+                )
+            kind = "int8" if quantization == "int8" else "fp32"
         elif path.is_file():
             kind = "checkpoint"
         else:

@@ -1,0 +1,85 @@
+"""The exporter's kernel fusions (export/fusions.py): the tiny checkpoint exported with them (the default) and with
+`--no-fuse` computes the same actions, with and without committed actions; the fused graphs hold one fused op per
+norm, rotary and attention of every Euler step; ONNX Runtime runs fewer kernels for them."""
+
+from __future__ import annotations
+
+import collections
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+
+from kinrt_edge.core.graph_io import CACHE_INPUTS, PREFIX_OUTPUTS, expert_feed
+from kinrt_edge.runtime.bundle import load_bundle
+from kinrt_edge.runtime.policy import Policy, session_options
+
+TOLERANCE = 1e-4  # the exporter's fp32 parity tolerance
+
+
+def op_counts(path: Path) -> collections.Counter:
+    return collections.Counter(n.op_type for n in onnx.load(str(path), load_external_data=False).graph.node)
+
+
+def kernel_count(path: Path, tmp: Path) -> int:
+    """Nodes of the graph as ORT runs it (all optimizations on, as the runtime loads it)."""
+    saved = tmp / f"{path.parent.name}_{path.stem}.ort.onnx"
+    opts = session_options(1)
+    opts.optimized_model_filepath = str(saved)
+    opts.add_session_config_entry("session.optimized_model_external_initializers_file_name", saved.stem + ".data")
+    ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    return sum(op_counts(saved).values())
+
+
+def test_fused_expert_graph_has_one_op_per_pattern_and_step(tiny_bundle, tiny_bundle_unfused):
+    m = load_bundle(tiny_bundle, verify=False)
+    depth, steps = m.config.depth, m.steps
+    for k in range(m.num_experts):  # each expert's graph is fused after its own weights are in
+        fused = op_counts(m.path(m.experts[k].file))
+        assert fused["RotaryEmbedding"] == 2 * depth * steps  # queries and keys
+        assert fused["Attention"] == depth * steps
+        # 2 norms per layer and the final one, every step; all but each step's first follow a residual Add
+        assert fused["SkipSimplifiedLayerNormalization"] == 2 * depth * steps
+        assert fused["SimplifiedLayerNormalization"] == steps
+        assert fused["Softmax"] == fused["Pow"] == fused["Reciprocal"] == 0  # nothing left unfused
+    plain = op_counts(load_bundle(tiny_bundle_unfused, verify=False).path("expert_0.onnx"))
+    assert plain["Softmax"] == depth * steps and plain["RotaryEmbedding"] == plain["Attention"] == 0
+    assert sum(fused.values()) < 0.6 * sum(plain.values())
+
+
+def test_fused_prefix_graph(tiny_bundle, tiny_bundle_unfused):
+    m = load_bundle(tiny_bundle, verify=False)
+    fused, plain = op_counts(m.path(m.prefix.file)), op_counts(load_bundle(tiny_bundle_unfused, verify=False).path("prefix.onnx"))
+    depth = m.config.depth  # the Gemma stream: 2 rotaries, 1 attention, 2 norms per layer and the final one
+    assert fused["RotaryEmbedding"] == 2 * depth and fused["Attention"] == depth + m.config.vit_depth  # the ViT's too
+    assert fused["SimplifiedLayerNormalization"] + fused["SkipSimplifiedLayerNormalization"] == 2 * depth + 1
+    assert sum(fused.values()) < sum(plain.values())
+
+
+def test_ort_runs_fewer_kernels(tiny_bundle, tiny_bundle_unfused, tmp_path):
+    for graph in ("prefix.onnx", "expert_0.onnx"):
+        assert kernel_count(tiny_bundle / graph, tmp_path) < kernel_count(tiny_bundle_unfused / graph, tmp_path), graph
+
+
+@pytest.mark.parametrize("delay", [0, 7])
+def test_fused_and_tiny_bundle_unfuseds_compute_the_same(tiny_bundle, tiny_bundle_unfused, delay):
+    fused, plain = Policy.load(tiny_bundle, threads=1), Policy.load(tiny_bundle_unfused, threads=1)
+    rng = np.random.default_rng(delay)
+    m = fused.manifest
+    images = {name: rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for name in m.camera_names}
+    state = rng.uniform(-0.5, 0.5, len(m.joint_names)).astype(np.float32)
+    feed = fused.prefix_inputs(images, "pick up the box", state)
+    outs = [dict(zip(PREFIX_OUTPUTS, p.prefix.run(list(PREFIX_OUTPUTS), feed))) for p in (fused, plain)]
+    for name in PREFIX_OUTPUTS:
+        a, b = (np.asarray(o[name], np.float64) for o in outs)
+        assert np.abs(a - b).max() <= TOLERANCE * max(1.0, np.abs(b).max()), name
+    noise = rng.standard_normal((m.config.horizon, m.config.action_dim)).astype(np.float32)
+    committed = rng.uniform(-1, 1, noise.shape).astype(np.float32)
+    ex = expert_feed(noise, *(outs[1][n] for n in CACHE_INPUTS), committed, delay)
+    for k in range(m.num_experts):
+        a, b = (p.experts[k].run(None, ex)[0] for p in (fused, plain))
+        assert np.abs(a - b).max() <= TOLERANCE, k
+        if delay:  # the committed actions come back as given, fused or not
+            np.testing.assert_allclose(a[:delay], committed[:delay], atol=TOLERANCE)
