@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import random
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -120,7 +121,11 @@ class ServeProcess:
 def serve_process(tiny_bundle):
     """`kinrt-edge serve` of the tiny bundle in a process of its own (killable, interruptible), on a free loopback port."""
     cmd = [sys.executable, "-m", "kinrt_edge.cli", "serve", str(tiny_bundle), "--host", "127.0.0.1", "--port", "0", "--threads", "1"]
-    served = ServeProcess(subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True))
+    # Ctrl-C as from a terminal: a shell that starts pytest in the background has it ignore SIGINT, which its
+    # children inherit (the ignored disposition survives exec), and the server would never see the test's SIGINT
+    as_from_a_terminal = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, preexec_fn=as_from_a_terminal)
+    served = ServeProcess(proc)
 
     def read():
         for line in served.proc.stderr:
