@@ -147,6 +147,9 @@ def train_cmd(
     seed: int = typer.Option(0, help="Seed of the initialisation, the sampler and the flow-matching noise."),
     threads: Optional[int] = typer.Option(None, min=1, help="torch threads (default: all cores)."),
     resume: bool = typer.Option(False, help="Continue from <output>.state if it exists."),
+    init_from: Optional[Path] = typer.Option(
+        None, help="Fine-tune: start from this checkpoint's weights (same preset and routing), a fresh optimizer and schedule."
+    ),
     rtc_max_delay: int = typer.Option(
         0, min=0, help="Training-time real-time chunking: give each chunk's first d <= D actions clean (flow time 0), not in the loss."
     ),
@@ -197,7 +200,7 @@ def train_cmd(
             if not console.is_terminal and r["step"] % 50 == 0:  # logs to a file get a line now and then
                 console.print(f"step {r['step']}/{steps} {info} ({r['seconds']:.0f} s)")
 
-        ckpt = train(data, labels, output, tc, resume=resume, progress=show, threads=threads, keys=keys)
+        ckpt = train(data, labels, output, tc, resume=resume, progress=show, threads=threads, keys=keys, init_from=init_from)
     console.print(f"wrote {output} ({ckpt.extra['step']} steps, {routing} routing)")
 
 

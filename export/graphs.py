@@ -80,21 +80,32 @@ class ExpertGraph(nn.Module):
             mods = policy.modulations(t)  # pi0.5: (T, L, 2, 3, W), (T, 3, W); pi0: the folded time bias (T, W)
             clean = policy.modulations(torch.zeros(1))  # time 0: the committed actions' constants (prefix conditioning)
         self.pi0 = policy.pi0
-        self.register_buffer("layer_mods", mods if self.pi0 else mods[0])
-        self.register_buffer("final_mods", mods if self.pi0 else mods[1])
-        self.register_buffer("clean_layer_mods", clean if self.pi0 else clean[0])
-        self.register_buffer("clean_final_mods", clean if self.pi0 else clean[1])
+        if self.prefix_conditioned and not self.pi0:  # each step's pieces side by side: one Where, one Split per step
+            self.register_buffer("step_rows", self._rows(*mods))  # (T, 1, K)
+            self.register_buffer("clean_rows", self._rows(*clean))  # (1, 1, K)
+        elif self.pi0:
+            self.register_buffer("layer_mods", mods)  # (T, W)
+            self.register_buffer("clean_mods", clean)  # (1, W)
+        else:
+            self.register_buffer("layer_mods", mods[0])
+            self.register_buffer("final_mods", mods[1])
+
+    @staticmethod
+    def _rows(layer_mods, final_mods):
+        """(N, L, 2, 3, W), (N, 3, W) -> (N, 1, (6 L + 2) W): per layer attention gain, shift, gate, the FFN's, then the
+        final norm's gain and shift (its gate is unused)."""
+        return torch.cat([layer_mods.flatten(1), final_mods[:, :2].flatten(1)], 1)[:, None]
 
     def _mods(self, i: int, committed):
-        """Step i's time constants, per token (time 0 where committed) for a prefix-conditioned model."""
-        layer, final = self.layer_mods[i : i + 1], self.final_mods[i : i + 1]
-        if self.prefix_conditioned:
-            tokens = committed[0, :, 0]  # (H,)
-            if self.pi0:  # (1, W) -> (1, H, W)
-                return torch.where(tokens[None, :, None], self.clean_layer_mods[:, None], layer[:, None])
-            layer = torch.where(tokens[None, None, :, None, None, None], self.clean_layer_mods[:, :, None], layer[:, :, None])
-            final = torch.where(tokens[None, :, None, None], self.clean_final_mods[:, None], final[:, None])
-        return layer if self.pi0 else (layer, final)
+        """Step i's time constants; per token (time 0 where committed) for a prefix-conditioned model: one Where picks
+        each token's row, one Split cuts it into the (1, H, W) pieces the layers take (no Gather per layer)."""
+        if not self.prefix_conditioned:
+            return self.layer_mods[i : i + 1] if self.pi0 else (self.layer_mods[i : i + 1], self.final_mods[i : i + 1])
+        if self.pi0:  # (1, W) -> (1, H, W)
+            return torch.where(committed, self.clean_mods[:, None], self.layer_mods[i : i + 1, None])
+        rows = torch.where(committed, self.clean_rows, self.step_rows[i : i + 1])  # (1, H, K)
+        pieces = rows.split(self.policy.cfg.expert_width, -1)
+        return [pieces[6 * l : 6 * l + 6] for l in range(len(self.policy.expert_layers))], pieces[-2:]
 
     def forward(self, noise, prefix_k, prefix_v, prefix_mask, action_prefix, delay):
         # noise, action_prefix (H, D); prefix_k/v (L, Hkv, P, hd); prefix_mask (P,); delay () int64

@@ -45,7 +45,7 @@ class RMSNorm(nn.Module):
 class AdaRMSNorm(nn.Module):
     """pi0.5 adaptive RMSNorm: a dense layer on the time condition gives (scale, shift, gate).
 
-    out = norm(x) * (1 + scale) + shift; the caller adds its branch as x + y * gate.
+    out = norm(x) * gain + shift with gain = 1 + scale; the caller adds its branch as x + y * gate.
     The modulation depends on time only, so export computes it once per Euler step as a constant.
     """
 
@@ -55,15 +55,25 @@ class AdaRMSNorm(nn.Module):
         self.dense = nn.Linear(cond_dim, 3 * dim)
 
     def modulation(self, cond: torch.Tensor) -> torch.Tensor:
-        return self.dense(cond).unflatten(-1, (3, -1))  # (B, [S,] 3, dim): scale, shift, gate
+        # (B, [S,] 3, dim): gain, shift, gate. The gain (1 + scale) is made here, with the constants, so a graph that
+        # selects modulations at run time (per-token time, RTC) has no Add per norm.
+        scale, shift, gate = self.dense(cond).unflatten(-1, (3, -1)).unbind(-2)
+        return torch.stack([1.0 + scale, shift, gate], -2)
 
-    def forward(self, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
-        # x (B, S, dim); mod (B, 3, dim), or (B, S, 3, dim) per token (training-time RTC: committed actions at time 0)
-        if mod.dim() == 3:
-            mod = mod[:, None]
+    def forward(self, x: torch.Tensor, mod) -> torch.Tensor:
+        # x (B, S, dim); mod: a table (B, 3, dim) or per token (B, S, 3, dim) (training-time RTC: committed actions at
+        # time 0), or its pieces (gain, shift, ...), each (B, 1 | S, dim)
+        gain, shift = piece(mod, 0), piece(mod, 1)
         xf = x.float()
         y = (xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)).type_as(x)
-        return y * (1.0 + mod[:, :, 0]) + mod[:, :, 1]
+        return y * gain + shift
+
+
+def piece(mod, j: int) -> torch.Tensor:
+    """Piece ``j`` (B, 1 | S, dim) of a modulation: a table (B, [S,] n, dim) or an already split sequence."""
+    if not isinstance(mod, torch.Tensor):
+        return mod[j]
+    return mod[:, None, j] if mod.dim() == 3 else mod[:, :, j]
 
 
 class GeGLU(nn.Module):
@@ -221,16 +231,19 @@ class ExpertLayer(nn.Module):
         return torch.stack([self.input_norm.modulation(cond), self.post_attn_norm.modulation(cond)], -3)
 
     def forward(self, x, positions, prefix_k, prefix_v, allowed, mod, ffn):
-        # mod (B, 2, 3, W) or per token (B, S, 2, 3, W): [attention, ffn] x [scale, shift, gate], or None (pi0: no
-        # modulation, gates 1); ffn on (B, S, W)
+        # mod (B, 2, 3, W) or per token (B, S, 2, 3, W): [attention, ffn] x [gain, shift, gate], or its six pieces,
+        # or None (pi0: no modulation, gates 1); ffn on (B, S, W)
         if mod is None:
             return self.forward_kv(x, positions, prefix_k, prefix_v, allowed, ffn)[0]
-        if mod.dim() == 4:
-            mod = mod[:, None]  # one modulation for every token
-        q, k, v = self.attn.qkv(self.input_norm(x, mod[:, :, 0]), positions)
+        if isinstance(mod, torch.Tensor):
+            mod = mod[:, None] if mod.dim() == 4 else mod  # one modulation for every token
+            attn_mod, ffn_mod = mod[:, :, 0], mod[:, :, 1]
+        else:  # six pieces (B, 1 | S, W): attention gain, shift, gate, then the FFN's
+            attn_mod, ffn_mod = mod[:3], mod[3:]
+        q, k, v = self.attn.qkv(self.input_norm(x, attn_mod), positions)
         k, v = torch.cat([prefix_k, k], 2), torch.cat([prefix_v, v], 2)  # (B, Hkv, P + H, hd)
-        x = x + self.attn.o(attend(q, k, v, allowed)) * mod[:, :, 0, 2]
-        return x + ffn(self.post_attn_norm(x, mod[:, :, 1])) * mod[:, :, 1, 2]
+        x = x + self.attn.o(attend(q, k, v, allowed)) * piece(attn_mod, 2)
+        return x + ffn(self.post_attn_norm(x, ffn_mod)) * piece(ffn_mod, 2)
 
     def forward_kv(self, x, positions, prefix_k, prefix_v, allowed, ffn):
         """pi0's unmodulated layer; also returns the layer's own K/V (B, Hkv, S, hd), which the state token leaves."""
@@ -378,7 +391,8 @@ class KinRTPolicy(nn.Module):
         layer_mods, final_mod = mods
         h = self.action_in_proj(x_t)
         for i, layer in enumerate(self.expert_layers):
-            h = layer(h, positions, prefix_k[i], prefix_v[i], allowed, layer_mods[:, i], ffns[i])
+            mod = layer_mods[:, i] if isinstance(layer_mods, torch.Tensor) else layer_mods[i]  # table or per-layer pieces
+            h = layer(h, positions, prefix_k[i], prefix_v[i], allowed, mod, ffns[i])
         return self.action_out_proj(self.expert_norm(h, final_mod))
 
     def moe_ffns(self, expert_weights):

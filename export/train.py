@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from export.checkpoint import Checkpoint, save_checkpoint
+from export.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from export.model import KinRTPolicy, init_for_training
 from export.sampling import BalancedSampler
 from kinrt_edge.core import joints, tokenizer
@@ -225,6 +225,22 @@ def training_step(model: KinRTPolicy, obs: dict, actions: torch.Tensor, labels: 
     return action_loss + tc.router_loss_coef * router_loss, action_loss, router_loss, accuracy
 
 
+# What a fine-tune may change of the checkpoint's config: the training-only knobs and the RTC delay.
+FINE_TUNE_MAY_CHANGE = {"router_noise_std", "router_temperature", "rtc_max_delay"}
+
+
+def start_from(model: KinRTPolicy, path: Path) -> None:
+    """Copy a checkpoint's weights into ``model``, refusing one of another architecture (any config field but the
+    fine-tunable ones differs)."""
+    source = load_checkpoint(path)
+    theirs, ours = asdict(source.model.cfg), asdict(model.cfg)
+    differ = sorted(k for k in ours if k not in FINE_TUNE_MAY_CHANGE and theirs.get(k) != ours[k])
+    if differ:
+        shown = ", ".join(f"{k} {theirs.get(k)!r} (this run: {ours[k]!r})" for k in differ)
+        raise KinRTError(f"--init-from {path}: another model than this run's ({shown}); train with its preset and routing")
+    model.load_state_dict(source.model.state_dict())
+
+
 def train(
     data_dir: Path,
     labels_path: Path | None,
@@ -234,7 +250,10 @@ def train(
     progress=None,
     threads: int | None = None,
     keys: LeRobotKeys | None = None,
+    init_from: Path | None = None,
 ) -> Checkpoint:
+    """Train from the training init, or fine-tune from ``init_from``'s weights (a fresh optimizer and schedule: how
+    training-time RTC is usually added to a trained policy). ``resume`` continues this run from <output>.state."""
     if threads:
         torch.set_num_threads(threads)
     if tc.routing not in ROUTINGS:
@@ -249,6 +268,8 @@ def train(
     data = load_training_data(data_dir, labels_path, cfg, cfg.horizon, keys=keys, norm_stats=tc.norm_stats)
     model = KinRTPolicy(cfg)
     init_for_training(model, tc.seed)
+    if init_from is not None and not (resume and output.with_name(output.name + ".state").is_file()):
+        start_from(model, init_from)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     # Balanced by archetype for KinRT; the baselines see the data as it is.
@@ -274,6 +295,8 @@ def train(
         model.eval()
         extra = {"train": asdict(tc), "step": step, "history": history[-50:], "num_frames": int(len(data.labels))}
         extra["task_prompts"] = data.task_prompts  # the exporter copies it into the manifest: run/eval prompt with these
+        if init_from is not None:
+            extra["init_from"] = str(init_from)
         if ema is not None:
             extra["ema_updates"] = int(ema.n_averaged)
         weights = ema.module if ema is not None and ema.n_averaged > 0 else model

@@ -163,7 +163,9 @@ def test_training_init_starts_every_action_expert_layer_as_the_identity():
     init_for_training(model, seed=0)
     B, H, P = 2, model.cfg.horizon, 5
     layer_mods, final_mod = model.modulations(torch.rand(B))
-    assert torch.count_nonzero(layer_mods) == 0 and torch.count_nonzero(final_mod) == 0
+    # (gain, shift, gate) = (1 + 0, 0, 0) everywhere
+    for mods in (layer_mods, final_mod):
+        assert torch.equal(mods[..., 0, :], torch.ones_like(mods[..., 0, :])) and torch.count_nonzero(mods[..., 1:, :]) == 0
     h = torch.randn(B, H, model.cfg.expert_width)
     kv = torch.randn(B, model.cfg.num_kv_heads, P, model.cfg.head_dim)
     positions, allowed = model.suffix_geometry(torch.ones(B, P, dtype=torch.bool))
@@ -214,3 +216,27 @@ def test_an_rtc_trained_model_exports_prefix_conditioned_graphs(dataset, tmp_pat
     assert manifest.rtc == {"method": "prefix_conditioning", "max_delay": 6}
     assert read_manifest(tmp_path / "bundle").config.rtc_max_delay == 6
     validate(json.loads((tmp_path / "bundle" / "manifest.json").read_text()))
+
+
+def test_a_fine_tune_starts_from_the_checkpoint_and_may_add_rtc(dataset, tmp_path):
+    """--init-from: the source's weights, a fresh schedule; lr 0 for one step leaves them exactly as they were."""
+    source = train(dataset, dataset / "labels.npz", tmp_path / "s.pt", TrainConfig(preset="tiny", steps=2, batch_size=2))
+    tuned = train(
+        dataset,
+        dataset / "labels.npz",
+        tmp_path / "t.pt",
+        TrainConfig(preset="tiny", steps=1, batch_size=2, lr=0.0, rtc_max_delay=6),
+        init_from=tmp_path / "s.pt",
+    )
+    assert tuned.config.rtc_max_delay == 6 and load_checkpoint(tmp_path / "t.pt").extra["init_from"] == str(tmp_path / "s.pt")
+    for (n, x), (_, y) in zip(source.model.state_dict().items(), tuned.model.state_dict().items()):
+        assert torch.equal(x, y), n
+    fresh = train(dataset, dataset / "labels.npz", tmp_path / "f.pt", TrainConfig(preset="tiny", steps=1, batch_size=2, lr=0.0))
+    assert not torch.equal(fresh.model.action_out_proj.weight, source.model.action_out_proj.weight)
+
+
+def test_a_fine_tune_from_another_architecture_is_refused_before_anything_is_written(dataset, tmp_path):
+    train(dataset, None, tmp_path / "dense.pt", TrainConfig(preset="tiny", routing="dense", steps=1, batch_size=2))
+    with pytest.raises(KinRTError, match=r"--init-from .*dense.pt: another model than this run's \(num_experts 0 \(this run: 4\)\)"):
+        train(dataset, dataset / "labels.npz", tmp_path / "k.pt", TrainConfig(preset="tiny", steps=1, batch_size=2), init_from=tmp_path / "dense.pt")
+    assert not (tmp_path / "k.pt").exists()
