@@ -217,6 +217,9 @@ def export_cmd(
     fuse: bool = typer.Option(
         True, help="Rewrite the graphs into fewer, larger kernels (RMSNorm, rotary, attention; ONNX opset 23). --no-fuse: as traced."
     ),
+    merged_experts: bool = typer.Option(
+        True, help="Also write experts.onnx: every expert in one graph, so one session holds their shared weights once."
+    ),
     quantize: Optional[QuantizationName] = typer.Option(
         None,
         help="Write a quantized variant, checked against fp32 (action error <= 2 % of range, router agreement >= 99 %): "
@@ -280,6 +283,7 @@ def export_cmd(
             force=force,
             parity_count=parity_samples,
             fuse=fuse,
+            merged=merged_experts,
             progress=lambda msg: status.update(msg),
             tokenizer=tokenizer,
             prompt_format=prompt_format,
@@ -302,7 +306,26 @@ def export_cmd(
         )
 
 
+def merge_experts_cmd(bundle: Path = typer.Argument(..., help="A bundle folder with two expert graphs or more.")):
+    """Add experts.onnx to a bundle exported without it: every expert in one graph, the shared weights held once."""
+    from export.merged_experts import merge_into_bundle
+
+    with console.status("merging the expert graphs"):
+        manifest = merge_into_bundle(bundle)
+    console.print(
+        f"wrote {bundle / manifest.merged_experts.file}: {manifest.num_experts} experts in one graph, "
+        f"max abs difference to the expert graphs {manifest.parity['merged_experts_max_abs_diff']:.1e}"
+    )
+
+
 def register(app: typer.Typer) -> None:
     """The `kinrt_edge.commands` entry point: add the training-side commands to the `kinrt-edge` app."""
-    for name, fn in (("init-checkpoint", init_checkpoint), ("cluster", cluster), ("train", train_cmd), ("export", export_cmd)):
+    commands = (
+        ("init-checkpoint", init_checkpoint),
+        ("cluster", cluster),
+        ("train", train_cmd),
+        ("export", export_cmd),
+        ("merge-experts", merge_experts_cmd),
+    )
+    for name, fn in commands:
         app.command(name)(clear_errors(needs_training_extra(fn)))

@@ -28,6 +28,7 @@ from onnx_ir.passes import common as common_passes
 from export import bundle_writer, fusions, tokenizer_file
 from export.checkpoint import Checkpoint, join_problems, load_checkpoint
 from export.graphs import ExpertGraph, FoldedFFN, PrefixGraph
+from export.merged_experts import add_merged_experts
 from export.parity import check_parity, parity_samples, rtc_spec
 from kinrt_edge.core.errors import ExportError
 from kinrt_edge.core.graph_io import EXPERT_INPUTS, EXPERT_OUTPUTS, PREFIX_OUTPUTS, prefix_input_names
@@ -143,12 +144,14 @@ def export_bundle(
     prompt_state_dim: int | None = None,
     release_model: bool = False,
     fuse: bool = True,
+    merged: bool = True,
 ) -> Manifest:
     """``tokenizer``: a SentencePiece `.model` file (PaliGemma's) the bundle carries and the runtime prompts with, in
     openpi's ``prompt_format`` (default: the one the model's state_mode takes); None keeps the checkpoint's tokenizer.
     ``release_model``: free the torch model's weights once parity's torch side has run (the model cannot run after;
     always done for a checkpoint loaded here), so a full-size model and its graphs are never in memory together.
-    ``fuse``: rewrite the graphs into fewer, larger kernels (export.fusions; opset 23); False writes them as traced."""
+    ``fuse``: rewrite the graphs into fewer, larger kernels (export.fusions; opset 23); False writes them as traced.
+    ``merged``: also write `experts.onnx`, every expert in one graph (export.merged_experts; two experts or more)."""
     out_dir = Path(out_dir)
     bundle_writer.check_target(out_dir, force)  # before loading: refusing must not wait for a large checkpoint
     bundle_writer.remove_stale_staging(out_dir)
@@ -209,5 +212,8 @@ def export_bundle(
             task_prompts=ckpt.extra.get("task_prompts"),
             rtc=rtc,
         )
+        if merged:
+            progress("merging the expert graphs into one (experts.onnx)")
+            manifest = add_merged_experts(tmp, manifest)
         manifest = write_manifest(tmp, manifest)
     return replace(manifest, root=out_dir)

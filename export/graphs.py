@@ -105,7 +105,7 @@ class ExpertGraph(nn.Module):
             return torch.where(committed, self.clean_mods[:, None], self.layer_mods[i : i + 1, None])
         rows = torch.where(committed, self.clean_rows, self.step_rows[i : i + 1])  # (1, H, K)
         pieces = rows.split(self.policy.cfg.expert_width, -1)
-        return [pieces[6 * l : 6 * l + 6] for l in range(len(self.policy.expert_layers))], pieces[-2:]
+        return [pieces[6 * j : 6 * j + 6] for j in range(len(self.policy.expert_layers))], pieces[-2:]
 
     def forward(self, noise, prefix_k, prefix_v, prefix_mask, action_prefix, delay):
         # noise, action_prefix (H, D); prefix_k/v (L, Hkv, P, hd); prefix_mask (P,); delay () int64

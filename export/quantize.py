@@ -36,6 +36,7 @@ import onnxruntime
 from onnx import helper, numpy_helper, shape_inference
 
 from export import bundle_writer, tokenizer_file
+from export.merged_experts import add_merged_experts
 from kinrt_edge.bench import fidelity
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.core.errors import ExportError
@@ -269,7 +270,10 @@ def quantize_bundle(
             quantization=method,
             quantization_details=details,
             parity={**source.parity, "of": "the fp32 graphs this variant was quantized from"},
+            merged_experts=None,
         )
+        if source.merged_experts is not None:  # the variant's own merged graph, of its quantized expert graphs
+            manifest = add_merged_experts(tmp, manifest)
         write_manifest(tmp, manifest)
         progress(f"checking {method} against fp32 on {fidelity_samples} seeded observations")
         fp32, variant = Policy.load(source.root), Policy.load(tmp)

@@ -79,7 +79,7 @@ def test_fused_and_tiny_bundle_unfuseds_compute_the_same(tiny_bundle, tiny_bundl
     committed = rng.uniform(-1, 1, noise.shape).astype(np.float32)
     ex = expert_feed(noise, *(outs[1][n] for n in CACHE_INPUTS), committed, delay)
     for k in range(m.num_experts):
-        a, b = (p.experts[k].run(None, ex)[0] for p in (fused, plain))
+        a, b = (p.run_expert(k, ex) for p in (fused, plain))
         assert np.abs(a - b).max() <= TOLERANCE, k
         if delay:  # the committed actions come back as given, fused or not
             np.testing.assert_allclose(a[:delay], committed[:delay], atol=TOLERANCE)

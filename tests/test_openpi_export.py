@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from export.sources import SourceKind, detect
 from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ExportError
-from kinrt_edge.core.graph_io import EXPERT_OUTPUTS, PREFIX_OUTPUTS, expert_feed
+from kinrt_edge.core.graph_io import PREFIX_OUTPUTS, expert_feed
 from kinrt_edge.core.joints import JOINT_NAMES
 from kinrt_edge.core.manifest_schema import validate
 from kinrt_edge.runtime.policy import Policy
@@ -72,8 +72,7 @@ def run_graphs(bundle: Path, fixture: Path) -> tuple[list[int], np.ndarray]:
             "token_mask": inputs["tokenized_prompt_mask"][b],
         }
         k, v, mask, _, expert = policy.prefix.run(list(PREFIX_OUTPUTS), feed)
-        graph = policy.experts[int(expert)]
-        chunks.append(graph.run(list(EXPERT_OUTPUTS), expert_feed(inputs["noise"][b], k, v, mask))[0])
+        chunks.append(policy.run_expert(int(expert), expert_feed(inputs["noise"][b], k, v, mask)))
         chosen.append(int(expert))
     return chosen, np.stack(chunks)
 
@@ -138,7 +137,7 @@ def test_a_pi0_checkpoint_exports_to_graphs_that_act_as_openpi(tmp_path, sp_mode
             "state": inputs["state"][b],  # normalized, zero-padded to 32, as openpi feeds it
         }
         k, v, mask, _, expert = policy.prefix.run(list(PREFIX_OUTPUTS), feed)
-        actions = policy.experts[int(expert)].run(list(EXPERT_OUTPUTS), expert_feed(inputs["noise"][b], k, v, mask))[0]
+        actions = policy.run_expert(int(expert), expert_feed(inputs["noise"][b], k, v, mask))
         assert np.abs(actions - want[b]).max() <= 1e-4 * np.abs(want[b]).max()
     # and through the runtime: a 14-joint state in, z-scored and padded to 32 for the state token; 14 targets out
     out = policy.infer({c: np.full((48, 64, 3), 120, np.uint8) for c in CAMERAS}, "press the button", np.zeros(14, np.float32), seed=0)

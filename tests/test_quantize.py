@@ -47,6 +47,8 @@ def test_int8_bundle_keeps_the_contract(int8_bundle, tiny_bundle):
     assert q.prefix.outputs == f.prefix.outputs
     assert q.files["prefix.data"].bytes < 0.75 * f.files["prefix.data"].bytes  # embeddings stay fp32
     assert q.weight_sharing["shared_tensors"] > 0  # the shared FFN halves stay shared in int8
+    # the variant's own merged graph, of its int8 expert graphs, checked against them
+    assert q.merged_experts.inputs == f.merged_experts.inputs and q.parity["merged_experts_max_abs_diff"] <= 1e-5
     fid = q.fidelity  # recorded whatever it is (the gate is off for this fixture)
     assert fid["reference"] == "fp32 bundle" and fid["samples"] == 16
     assert fid["max_abs_err_pct_range"] > 0 and 0.0 <= fid["router_agreement"] <= 1.0
@@ -126,6 +128,7 @@ def test_weight_only_variants_use_block_quantized_kernels(method, tiny_bundle, t
     smaller = m.files["expert_0.data"].bytes + m.files["experts_shared.data"].bytes
     assert smaller < 0.75 * (f.files["expert_0.data"].bytes + f.files["experts_shared.data"].bytes)
     q, p = Policy.load(out), Policy.load(tiny_bundle)
+    assert q.merged is not None and m.parity["merged_experts_max_abs_diff"] <= 1e-5  # MatMulNBits inside If branches too
     rng = np.random.default_rng(2)
     images = {name: rng.integers(0, 256, (60, 80, 3), dtype=np.uint8) for name in p.manifest.camera_names}
     state = p.state_stats.mean.astype(np.float32)

@@ -209,7 +209,7 @@ def test_a_lerobot_pi0_folder_exports_to_a_bundle_that_acts_as_openpi(tmp_path, 
     openpi's pi0 form; the bundle's graphs give openpi's actions, and its runtime unnormalizes as LeRobot's postprocessor."""
     from export import sources
     from export.exporter import export_bundle
-    from kinrt_edge.core.graph_io import EXPERT_OUTPUTS, PREFIX_OUTPUTS, expert_feed
+    from kinrt_edge.core.graph_io import PREFIX_OUTPUTS, expert_feed
     from kinrt_edge.runtime.policy import Policy
 
     ckpt = sources.load_source(sources.detect(SOURCES["pi0", "LeRobot"]), action_mode="absolute", vit_heads=VIT_HEADS)
@@ -230,7 +230,7 @@ def test_a_lerobot_pi0_folder_exports_to_a_bundle_that_acts_as_openpi(tmp_path, 
             "state": inputs["state"][b],
         }
         k, v, mask, _, expert = policy.prefix.run(list(PREFIX_OUTPUTS), feed)
-        actions = policy.experts[int(expert)].run(list(EXPERT_OUTPUTS), expert_feed(inputs["noise"][b], k, v, mask))[0]
+        actions = policy.run_expert(int(expert), expert_feed(inputs["noise"][b], k, v, mask))
         err, tol = max_err(actions, want[b])
         assert err <= tol, f"sample {b}: bundle vs openpi JAX max abs error {err:.2e} (tolerance {tol:.2e})"
     # the runtime's state: z-scored by LeRobot's statistics and zero-padded to 32, as LeRobot's prepare_state pads it

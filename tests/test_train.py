@@ -207,6 +207,29 @@ def test_rtc_training_leaves_the_committed_actions_out_of_the_loss(dataset):
     assert loss(other, None) != pytest.approx(loss(noise, None), abs=1e-4)  # without RTC the same noise counts
 
 
+def test_rtc_training_scores_the_velocity_that_inference_integrates(dataset):
+    """No train/inference gap in the per-token time: at the same x_t, time and delay, the training loss is the masked
+    error of the velocity the Euler loop integrates (and the exported graphs are parity-checked against that loop)."""
+    model = random_checkpoint("tiny", seed=0, rtc_max_delay=8).model.eval()
+    data = load_training_data(dataset, dataset / "labels.npz", model.cfg, model.cfg.horizon)
+    obs, actions = make_batch(data, np.arange(4))
+    noise, t, delay = torch.randn(actions.shape, generator=torch.Generator().manual_seed(2)), 0.7, torch.tensor([0, 3, 8, 5])
+    with torch.no_grad():
+        loss = model.loss(obs, actions, noise, torch.full((4,), t), delay=delay)[0].item()
+        k, v, mask, routing = model.prefix(**obs)
+        positions, allowed = model.suffix_geometry(mask)
+        committed = model.committed(delay, 4)
+        x = model.fix_committed(t * noise + (1 - t) * actions, t, noise, actions, committed, prefix_conditioned=True)
+        pred = model.velocity(x, k, v, positions, allowed, model.step_modulations(t, 4, committed), model.moe_ffns(routing[2]))
+    free = (~committed).float()
+    want = ((pred - (noise - actions)).pow(2) * free).sum() / (free.sum() * actions.shape[-1])
+    assert loss == pytest.approx(want.item(), rel=1e-5)
+    # and the per-token time reaches the free actions (through attention): all tokens at time t predict otherwise
+    with torch.no_grad():
+        flat = model.velocity(x, k, v, positions, allowed, model.step_modulations(t, 4, None), model.moe_ffns(routing[2]))
+    assert ((flat - pred).abs() * free)[1:].max() > 1e-3 and torch.equal(flat[0], pred[0])  # sample 0: nothing committed
+
+
 def test_an_rtc_trained_model_exports_prefix_conditioned_graphs(dataset, tmp_path):
     from export.exporter import export_bundle
 
@@ -238,5 +261,11 @@ def test_a_fine_tune_starts_from_the_checkpoint_and_may_add_rtc(dataset, tmp_pat
 def test_a_fine_tune_from_another_architecture_is_refused_before_anything_is_written(dataset, tmp_path):
     train(dataset, None, tmp_path / "dense.pt", TrainConfig(preset="tiny", routing="dense", steps=1, batch_size=2))
     with pytest.raises(KinRTError, match=r"--init-from .*dense.pt: another model than this run's \(num_experts 0 \(this run: 4\)\)"):
-        train(dataset, dataset / "labels.npz", tmp_path / "k.pt", TrainConfig(preset="tiny", steps=1, batch_size=2), init_from=tmp_path / "dense.pt")
+        train(
+            dataset,
+            dataset / "labels.npz",
+            tmp_path / "k.pt",
+            TrainConfig(preset="tiny", steps=1, batch_size=2),
+            init_from=tmp_path / "dense.pt",
+        )
     assert not (tmp_path / "k.pt").exists()

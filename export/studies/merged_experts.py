@@ -43,18 +43,29 @@ import onnx
 import onnxruntime as ort
 from onnx import helper
 
+from export.merged_experts import PARITY_TOLERANCE as PARITY_TOLERANCE
+from export.merged_experts import (
+    build_merged_graph,
+    constant_nodes,
+    expert_tests,
+    flat_chain,
+    merged_model,
+    own_names,
+    own_of,
+    renamed,
+    value_info,
+)
 from export.studies.timing import Inputs, interleaved, open_session
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.bench.probe import peak_rss_mb
-from kinrt_edge.core.graph_io import PREFIX_OUTPUTS, expert_feed
+from kinrt_edge.core.graph_io import EXPERT_INDEX_INPUT, PREFIX_OUTPUTS, expert_feed
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import session_options
 
 MERGED_FORMS = ("select", "loop", "site", "split", "site-nested")
-EXPERT_INPUT = "expert"
+EXPERT_INPUT = EXPERT_INDEX_INPUT
 NO_PREPACK = "+no-prepack"
 BASELINES = ("default one", "default all")  # the runtime's way: prefix + one / all per-expert sessions
-PARITY_TOLERANCE = 1e-5
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -66,55 +77,12 @@ def variants() -> tuple[str, ...]:
 # ----------------------------------------------------------------------------------------------- building
 
 
-def _own_names(models: list[onnx.ModelProto]) -> set[str]:
-    """Initializers that are not the same entry in every expert graph (for external ones: file, offset, length)."""
-    first = {t.name: t.SerializeToString() for t in models[0].graph.initializer}
-    own = set()
-    for m in models[1:]:
-        own |= {t.name for t in m.graph.initializer if first.get(t.name) != t.SerializeToString()}
-    return own
-
-
-def _constant_nodes(graph: onnx.GraphProto, own: set[str]) -> tuple[list, set[str], set[str]]:
-    """(nodes computed from initializers only, in graph order; their outputs; the subset of outputs that depend on
-    an expert's own weights). These are what ORT constant-folds: hoisted out of branches, ORT folds them once."""
-    const = {t.name for t in graph.initializer}
-    dependent = set(own)
-    nodes = []
-    for node in graph.node:
-        if node.input and all(i == "" or i in const for i in node.input):
-            nodes.append(node)
-            const.update(node.output)
-            if any(i in dependent for i in node.input):
-                dependent.update(node.output)
-    return nodes, const, dependent
-
-
-def _renamed(node: onnx.NodeProto, rename) -> onnx.NodeProto:
-    copy = onnx.NodeProto()
-    copy.CopyFrom(node)
-    copy.input[:] = [rename(i) if i else i for i in node.input]
-    copy.output[:] = [rename(o) for o in node.output]
-    if copy.name:  # node names unique within each graph: the first output's name is
-        copy.name = f"{copy.output[0]}/node"
-    return copy
-
-
-def _value_info(name: str, template: onnx.ValueInfoProto | None) -> onnx.ValueInfoProto:
-    if template is None:  # the type is enough: ORT infers shapes through If
-        return helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None)
-    info = onnx.ValueInfoProto()
-    info.CopyFrom(template)
-    info.name = name
-    return info
-
-
 def _nested_chain(branches: list[tuple[list, list[str]]], outputs: list[str], types: dict, tag: str) -> list:
     """If(expert == 0, branch 0, If(expert == 1, branch 1, ... branch N-1)); ``branches``: (nodes, output names).
     Branch k > 0 lies k + 1 graphs deep (measured: ORT then leaves its weights unprepacked; see the module doc)."""
 
     def graph(nodes, outs, name):
-        return helper.make_graph(nodes, name, [], [_value_info(o, types.get(r)) for o, r in zip(outs, outputs)])
+        return helper.make_graph(nodes, name, [], [value_info(o, types.get(r)) for o, r in zip(outs, outputs)])
 
     nodes, outs = branches[-1]
     otherwise = graph(nodes, outs, f"{tag}_e{len(branches) - 1}")
@@ -126,29 +94,8 @@ def _nested_chain(branches: list[tuple[list, list[str]]], outputs: list[str], ty
         )
         if k == 0:
             return [node]
-        otherwise = helper.make_graph([node], f"{tag}_else{k}", [], [_value_info(o, types.get(r)) for o, r in zip(names, outputs)])
+        otherwise = helper.make_graph([node], f"{tag}_else{k}", [], [value_info(o, types.get(r)) for o, r in zip(names, outputs)])
     raise ValueError("a chain needs two experts or more")
-
-
-def _flat_chain(branches: list, outputs: list[str], types: dict, tag: str, fallback: list[str], first: int = 0) -> list:
-    """r_k = If(expert == k, branch k, r_{k-1}) for k = first, first + 1, ...; r_{first-1} = ``fallback`` (outer-scope
-    values of the outputs' types: a placeholder the chain replaces, or expert 0's own tensors). Every branch is one
-    graph deep; the chain's last result is ``outputs``."""
-    nodes, previous = [], fallback
-    last = first + len(branches) - 1
-    for k, (body, outs) in enumerate(branches, start=first):
-        names = outputs if k == last else [f"{tag}/r{k}/{o}" for o in outputs]
-        keep = [f"{tag}/keep{k}/{o}" for o in outputs]
-        then = helper.make_graph(body, f"{tag}_e{k}", [], [_value_info(o, types.get(r)) for o, r in zip(outs, outputs)])
-        otherwise = helper.make_graph(
-            [helper.make_node("Identity", [p], [q]) for p, q in zip(previous, keep)],
-            f"{tag}_keep{k}",
-            [],
-            [_value_info(q, types.get(r)) for q, r in zip(keep, outputs)],
-        )
-        nodes.append(helper.make_node("If", [f"{EXPERT_INPUT}_is_{k}"], names, then_branch=then, else_branch=otherwise))
-        previous = names
-    return nodes
 
 
 def _ffn_sites(body: list, dependent: set[str]) -> list[tuple[list, str, str]]:
@@ -189,27 +136,17 @@ def build_merged(bundle: Path, form: str, out: Path) -> Path:
             for entry in t.external_data:
                 if entry.key == "location" and not (out / entry.value).exists():
                     shutil.copyfile(m.root / entry.value, out / entry.value)
-    base, own = models[0].graph, _own_names(models)
+    path = out / f"experts_{form}.onnx"
+    if form == "loop":  # the form the exporter writes (export/merged_experts.py)
+        onnx.save(build_merged_graph(models), str(path))
+        return path
+    base, own = models[0].graph, own_names(models)
     count = len(models)
-    own_of = lambda k, name: f"expert{k}/{name}"  # noqa: E731
-    inits = [t for t in base.initializer if t.name not in own]
-    for k, model in enumerate(models):
-        for t in model.graph.initializer:
-            if t.name in own:
-                copy = onnx.TensorProto()
-                copy.CopyFrom(t)
-                copy.name = own_of(k, t.name)
-                inits.append(copy)
-    const_nodes, _, dependent = _constant_nodes(base, own)
+    const_nodes, _, dependent = constant_nodes(base, own)
     const_ids = {id(n) for n in const_nodes}
     body = [n for n in base.node if id(n) not in const_ids]
     types = {v.name: v for v in (*base.value_info, *base.output)}
-    tests = [
-        helper.make_node(
-            "Constant", [], [f"{EXPERT_INPUT}_{k}"], value=helper.make_tensor(f"{EXPERT_INPUT}_{k}", onnx.TensorProto.INT64, [], [k])
-        )
-        for k in range(count)
-    ] + [helper.make_node("Equal", [EXPERT_INPUT, f"{EXPERT_INPUT}_{k}"], [f"{EXPERT_INPUT}_is_{k}"]) for k in range(count)]
+    tests = expert_tests(count)
     # for expert k: its own weights and everything computed from them get its names; the rest is shared
     in_expert = lambda k: lambda name: own_of(k, name) if name in dependent else name  # noqa: E731
 
@@ -220,20 +157,8 @@ def build_merged(bundle: Path, form: str, out: Path) -> Path:
             for k in range(1, count)
         ]
         init_types = {t.name: helper.make_tensor_value_info(t.name, t.data_type, list(t.dims)) for t in base.initializer}
-        chain = _flat_chain(branches, ordered, init_types, "select", [own_of(0, n) for n in ordered], first=1)
+        chain = flat_chain(branches, ordered, init_types, "select", [own_of(0, n) for n in ordered], first=1)
         nodes = [*tests, *chain, *base.node]
-    elif form == "loop":
-        hoisted = [n for n in const_nodes if not any(o in dependent for o in n.output)]
-        for k in range(count):
-            hoisted += [_renamed(n, in_expert(k)) for n in const_nodes if any(o in dependent for o in n.output)]
-        outputs = [o.name for o in base.output]
-        local = {o for n in body for o in n.output}
-        branches = []
-        for k in range(count):
-            name = lambda v, k=k: f"b{k}/{v}" if v in local else in_expert(k)(v)  # noqa: E731
-            branches.append(([_renamed(n, name) for n in body], [name(o) for o in outputs]))
-        placeholder = [base.input[0].name] * len(outputs)  # noise: the shape of the actions, never returned
-        nodes = [*hoisted, *tests, *_flat_chain(branches, outputs, types, "loop", placeholder)]
     elif form in ("site", "split", "site-nested"):
         split = form == "split"
         hoisted = [n for n in const_nodes if not any(o in dependent for o in n.output)]
@@ -241,7 +166,7 @@ def build_merged(bundle: Path, form: str, out: Path) -> Path:
         halves = {n.output[0]: list(n.input) for n in const_nodes if n.op_type == "Concat" and any(i in own for i in n.input)}
         if not split:
             for k in range(count):
-                hoisted += [_renamed(n, in_expert(k)) for n in const_nodes if any(o in dependent for o in n.output)]
+                hoisted += [renamed(n, in_expert(k)) for n in const_nodes if any(o in dependent for o in n.output)]
         sites = _ffn_sites(body, dependent)
         if not sites:
             raise ValueError("no FFN call found in the expert graph")
@@ -260,13 +185,13 @@ def build_merged(bundle: Path, form: str, out: Path) -> Path:
                     )
                 else:
                     name = lambda v, k=k, s=s, local=local: f"s{s}b{k}/{v}" if v in local else in_expert(k)(v)  # noqa: E731
-                branches.append(([_renamed(n, name) for n in region], [name(output)]))
+                branches.append(([renamed(n, name) for n in region], [name(output)]))
             routed = f"{output}/expert" if split else output
             types[routed] = types.get(output)
             if form == "site-nested":
                 site = _nested_chain(branches, [routed], types, f"site{s}")
             else:  # x: the shape of the FFN's output, a placeholder the chain never returns
-                site = _flat_chain(branches, [routed], types, f"site{s}", [x])
+                site = flat_chain(branches, [routed], types, f"site{s}", [x])
             if split:  # the shared half once, in the main graph, added to the chosen expert's half
                 name = (
                     lambda v, s=s, local=local: f"s{s}sh/{v}"
@@ -275,7 +200,7 @@ def build_merged(bundle: Path, form: str, out: Path) -> Path:
                     if v in halves
                     else v
                 )  # noqa: E731
-                site = [*(_renamed(n, name) for n in region), *site, helper.make_node("Add", [name(output), routed], [output])]
+                site = [*(renamed(n, name) for n in region), *site, helper.make_node("Add", [name(output), routed], [output])]
             replace[id(region[-1])] = site
             dropped |= {id(n) for n in region}
         ordered = [m for n in body for m in replace.get(id(n), [] if id(n) in dropped else [n])]
@@ -283,13 +208,7 @@ def build_merged(bundle: Path, form: str, out: Path) -> Path:
     else:
         raise ValueError(f"unknown form {form!r}; choose from {', '.join(MERGED_FORMS)}")
 
-    inputs = [*base.input, helper.make_tensor_value_info(EXPERT_INPUT, onnx.TensorProto.INT64, [])]
-    produced = {o for n in nodes for o in n.output}  # the loop form's body values live in its branches
-    value_info = [v for v in base.value_info if v.name in produced]
-    graph = helper.make_graph(nodes, f"experts_{form}", inputs, list(base.output), inits, value_info=value_info)
-    merged = helper.make_model(graph, opset_imports=list(models[0].opset_import), ir_version=models[0].ir_version)
-    path = out / f"experts_{form}.onnx"
-    onnx.save(merged, str(path))
+    onnx.save(merged_model(models, nodes, f"experts_{form}", own), str(path))
     return path
 
 

@@ -43,7 +43,7 @@ class Inputs:
     """One observation through the fp32 prefix: the feeds every study uses, and the graphs it times."""
 
     def __init__(self, bundle: Path, threads: int):
-        self.policy = Policy.load(bundle, threads=threads)
+        self.policy = Policy.load(bundle, threads=threads, merged=False)  # the studies time the expert graphs themselves
         m = self.policy.manifest
         o = observation(0, m.camera_names, self.policy.state_stats)
         self.obs = o

@@ -3,7 +3,7 @@
 Run by the benchmark as subprocesses, so that one backend's memory or thread pool never
 contaminates another's figure, and so BLAS threads can be fixed before numpy loads:
 
-    python -m kinrt_edge.bench.probe load ort BUNDLE --threads 2 --experts all
+    python -m kinrt_edge.bench.probe load ort BUNDLE --threads 2 --experts all   (one | all | separate)
     python -m kinrt_edge.bench.probe load torch CKPT --threads 2 --steps 10
     python -m kinrt_edge.bench.probe sgemm --threads 2 --size 2048
 
@@ -53,7 +53,9 @@ def probe_load(backend: str, path: str, threads: int, experts: str, steps: int, 
         policy = torch_side.torch_policy(path, steps=steps, threads=threads)
         cameras, stats, count = policy.cfg.camera_names, policy.ckpt.state_stats, max(policy.cfg.num_experts, 1)
     else:
-        policy = Policy.load(path, threads=threads, experts=None if experts == "all" else [0], spinning=spinning)
+        # all: as the runtime loads them (the merged graph when the bundle has one); separate: one session per expert graph
+        subset = [0] if experts == "one" else None
+        policy = Policy.load(path, threads=threads, experts=subset, spinning=spinning, merged=experts != "separate")
         cameras, stats, count = policy.manifest.camera_names, policy.state_stats, len(policy.loaded_experts)
     t2 = time.perf_counter()
     obs = observation(0, tuple(cameras), stats)
@@ -71,6 +73,7 @@ def probe_load(backend: str, path: str, threads: int, experts: str, steps: int, 
         "baseline_rss_mb": baseline,
         "peak_rss_mb": peak_rss_mb(),
         "experts_loaded": count,
+        "merged_session": getattr(policy, "merged", None) is not None,
     }
 
 
@@ -108,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
     load.add_argument("backend", choices=["ort", "ort-int8", "torch"])
     load.add_argument("path")
     load.add_argument("--threads", type=int, required=True)
-    load.add_argument("--experts", choices=["one", "all"], default="all")
+    load.add_argument("--experts", choices=["one", "all", "separate"], default="all")
     load.add_argument("--steps", type=int, default=10)
     load.add_argument("--spinning", action="store_true")
     sgemm = sub.add_parser("sgemm")

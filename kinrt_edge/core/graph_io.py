@@ -10,6 +10,7 @@ them, and a bundle's manifest is checked against the shapes its own config says 
              -> actions (H, D) float
              (real-time chunking: the first `delay` actions are committed, `action_prefix` holds them normalized;
              bundles exported before it have no `rtc` in their manifest and take the first four inputs only)
+    merged experts (optional, two experts or more): an expert graph's inputs, expert () int64 -> actions (H, D) float
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ RTC_INPUTS: tuple[str, ...] = ("action_prefix", "delay")
 EXPERT_INPUTS: tuple[str, ...] = ("noise", *CACHE_INPUTS, *RTC_INPUTS)
 LEGACY_EXPERT_INPUTS: tuple[str, ...] = EXPERT_INPUTS[:4]  # before real-time chunking
 EXPERT_OUTPUTS: tuple[str, ...] = ("actions",)
+EXPERT_INDEX_INPUT = "expert"  # the merged expert graph's extra input: which expert runs (the prefix graph's output)
 DTYPES = ("float", "bool", "int64")
 
 
@@ -81,3 +83,8 @@ def expected_io(config, rtc: bool = True) -> dict[str, tuple[TensorSpec, ...]]:
         ),
         "expert outputs": (TensorSpec("actions", (H, D), "float"),),
     }
+
+
+def merged_expert_inputs(expert_inputs: tuple[TensorSpec, ...]) -> tuple[TensorSpec, ...]:
+    """The merged expert graph's inputs: an expert graph's, then which expert."""
+    return (*expert_inputs, TensorSpec(EXPERT_INDEX_INPUT, (), "int64"))

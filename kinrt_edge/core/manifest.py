@@ -5,6 +5,8 @@
       prefix.onnx  + prefix.data            vision + prefix stream + router
       expert_<k>.onnx + expert_<k>.data     expert k's folded FFN weights (the part that differs)
       experts_shared.data                   weights every expert graph shares, stored once
+      experts.onnx                          optional: all experts in one graph, picked by an `expert` input
+                                            (reads the files above; export/merged_experts.py)
       paligemma_tokenizer.model             only with a SentencePiece tokenizer (openpi's prompts; paligemma_tokenizer.py)
 
 `Manifest` is the typed form; `read_manifest` and `write_manifest` are its only reader and writer, and
@@ -25,7 +27,7 @@ from pathlib import Path
 from kinrt_edge.core.config import ADDED_FIELDS, KinRTConfig
 from kinrt_edge.core.errors import BundleError, KinRTError
 from kinrt_edge.core.fsio import atomic_write, sha256_file
-from kinrt_edge.core.graph_io import DTYPES, GraphSpec, TensorSpec, expected_io
+from kinrt_edge.core.graph_io import DTYPES, GraphSpec, TensorSpec, expected_io, merged_expert_inputs
 from kinrt_edge.core.paligemma_tokenizer import TYPE as PALIGEMMA_TYPE
 from kinrt_edge.core.paligemma_tokenizer import PaliGemmaTokenizer
 from kinrt_edge.core.tokenizer import TYPE as WORD_TYPE
@@ -95,6 +97,9 @@ class Manifest:
     # real-time chunking in the expert graphs: {"method": one of RTC_METHODS, "max_delay": committed actions at most};
     # None: a bundle exported before it (its graphs take no action prefix)
     rtc: dict | None = None
+    # every expert in one graph (an `expert` input picks one) reading the same weights, so one session holds the
+    # shared weights once; None: a bundle without it (older, or a dense model), run one session per expert graph
+    merged_experts: GraphSpec | None = None
     created: str = ""
     files: dict[str, FileEntry] = field(default_factory=dict)  # filled in by write_manifest
     root: Path | None = field(default=None, compare=False)  # the folder it was read from (not serialized)
@@ -118,7 +123,8 @@ class Manifest:
     def required_files(self) -> list[str]:
         """The files the runtime reads besides the manifest: the graphs, and a SentencePiece tokenizer's model."""
         tokenizer = [self.tokenizer.file] if isinstance(self.tokenizer, PaliGemmaTokenizer) else []
-        return [self.prefix.file, *(g.file for g in self.experts), *tokenizer]
+        merged = [] if self.merged_experts is None else [self.merged_experts.file]
+        return [self.prefix.file, *(g.file for g in self.experts), *merged, *tokenizer]
 
     def path(self, name: str) -> Path:
         if self.root is None:
@@ -150,7 +156,11 @@ class Manifest:
             "delta_mask": list(self.delta_mask),
             "norm_stats": {"state": self.state_stats.to_dict(), "actions": self.action_stats.to_dict()},
             "tokenizer": self.tokenizer.spec(),
-            "graphs": {"prefix": graph(self.prefix), "experts": [graph(g) for g in self.experts]},
+            "graphs": {
+                "prefix": graph(self.prefix),
+                "experts": [graph(g) for g in self.experts],
+                **({} if self.merged_experts is None else {"merged_experts": graph(self.merged_experts)}),
+            },
             "weight_sharing": self.weight_sharing,
             "quantization": self.quantization,
             "quantization_details": self.quantization_details,
@@ -203,6 +213,7 @@ class Manifest:
                 checkpoint_extra=dict(data["checkpoint_extra"]),
                 task_prompts=_task_prompts(data.get("task_prompts")),
                 rtc=None if data.get("rtc") is None else {"method": str(data["rtc"]["method"]), "max_delay": int(data["rtc"]["max_delay"])},
+                merged_experts=None if graphs.get("merged_experts") is None else _graph(graphs["merged_experts"]),
                 created=str(data["created"]),
                 files={_bare(name): FileEntry(str(e["sha256"]), int(e["bytes"])) for name, e in data["files"].items()},
                 root=root,
@@ -289,6 +300,12 @@ class Manifest:
         routes = max(self.config.num_experts, 1)
         problems = [] if len(self.experts) == routes else [f"{len(self.experts)} expert graphs for {routes} experts (config.num_experts)"]
         graphs = [("prefix", self.prefix, self.prefix.file)] + [("expert", g, g.file) for g in self.experts]
+        if self.merged_experts is not None:
+            want["merged inputs"] = merged_expert_inputs(want["expert inputs"])
+            want["merged outputs"] = want["expert outputs"]
+            graphs.append(("merged", self.merged_experts, self.merged_experts.file))
+            if len(self.experts) < 2:
+                problems.append(f"graphs.merged_experts for {len(self.experts)} expert graph (a merged graph needs two or more)")
         for kind, graph, file in graphs:
             for side, got in (("inputs", graph.inputs), ("outputs", graph.outputs)):
                 expected = want[f"{kind} {side}"]

@@ -4,7 +4,16 @@ against it; `Manifest.from_dict` is the runtime's own check (the edge install ha
 
 from __future__ import annotations
 
-from kinrt_edge.core.graph_io import DTYPES, EXPERT_INPUTS, EXPERT_OUTPUTS, LEGACY_EXPERT_INPUTS, PREFIX_INPUTS, PREFIX_OUTPUTS, STATE_INPUT
+from kinrt_edge.core.graph_io import (
+    DTYPES,
+    EXPERT_INDEX_INPUT,
+    EXPERT_INPUTS,
+    EXPERT_OUTPUTS,
+    LEGACY_EXPERT_INPUTS,
+    PREFIX_INPUTS,
+    PREFIX_OUTPUTS,
+    STATE_INPUT,
+)
 from kinrt_edge.core.manifest import FORMAT_VERSION, KIND, QUANTIZATIONS, REQUIRED, RTC_METHODS
 from kinrt_edge.core.paligemma_tokenizer import FORMATS as PALIGEMMA_FORMATS
 from kinrt_edge.core.paligemma_tokenizer import TYPE as PALIGEMMA_TYPE
@@ -112,6 +121,10 @@ SCHEMA = {
                     "type": "array",
                     "minItems": 1,
                     "items": {"oneOf": [_graph(list(names), list(EXPERT_OUTPUTS)) for names in (EXPERT_INPUTS, LEGACY_EXPERT_INPUTS)]},
+                },
+                # optional: every expert in one graph, an `expert` input picking one (export/merged_experts.py)
+                "merged_experts": {
+                    "oneOf": [_graph([*names, EXPERT_INDEX_INPUT], list(EXPERT_OUTPUTS)) for names in (EXPERT_INPUTS, LEGACY_EXPERT_INPUTS)]
                 },
             },
         },

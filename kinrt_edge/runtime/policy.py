@@ -5,10 +5,12 @@
     out.actions   # (H, D) absolute joint targets, joint order of kinrt_edge.core.joints
     out.expert, out.router_probs, out.timings_ms
 
-Every expert session is created at load time, not on first use: the robot loop then has no
-first-time stall when the router picks a new expert, and a broken expert graph fails at
-start-up instead of mid-episode. The cost is the memory of N expert graphs (measured by
-`kinrt-edge bench`); their shared weights are stored once in the bundle.
+Every expert is ready at load time, not on first use: the robot loop then has no first-time
+stall when the router picks a new expert, and a broken expert graph fails at start-up instead
+of mid-episode. A bundle with a merged expert graph (`experts.onnx`) runs all experts from that
+one session, which holds the weights they share once; otherwise, or when only some experts are
+loaded, each expert graph gets its own session, each with its own copy of the shared weights
+(`kinrt-edge bench` measures both: BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import onnxruntime as ort
 
 from kinrt_edge.core import transforms
 from kinrt_edge.core.errors import BundleError, ConfigError, ObservationError
-from kinrt_edge.core.graph_io import EXPERT_INPUTS, EXPERT_OUTPUTS, LEGACY_EXPERT_INPUTS, PREFIX_OUTPUTS, GraphSpec
+from kinrt_edge.core.graph_io import EXPERT_INDEX_INPUT, EXPERT_INPUTS, EXPERT_OUTPUTS, LEGACY_EXPERT_INPUTS, PREFIX_OUTPUTS, GraphSpec
 from kinrt_edge.core.manifest import CONTRACT_KEY, Manifest
 from kinrt_edge.runtime.bundle import load_bundle
 
@@ -116,7 +118,10 @@ class Policy:
         providers: list[str] | None = None,
         experts: Sequence[int] | None = None,
         spinning: bool = False,
+        merged: bool = True,
     ):
+        """``experts``: load only these (memory figures); ``merged``: run all experts from the bundle's merged graph
+        when it has one and all are loaded (False: one session per expert graph, for comparison)."""
         self.manifest = manifest
         self.transform = manifest.transform()
         self.providers = resolve_providers(providers)
@@ -124,7 +129,10 @@ class Policy:
         self.prefix = self._session(manifest.prefix, opts)
         _check_contract(self.prefix, manifest)
         loaded = _expert_subset(experts, manifest.num_experts)  # all by default; a subset for memory figures
-        self.experts = [self._session(g, opts) if k in loaded else None for k, g in enumerate(manifest.experts)]
+        use_merged = merged and manifest.merged_experts is not None and len(loaded) == manifest.num_experts
+        self.merged = self._session(manifest.merged_experts, opts) if use_merged else None
+        # per expert graph: its own session, or None (not loaded, or run by the merged session)
+        self.experts = [self._session(g, opts) if k in loaded and not use_merged else None for k, g in enumerate(manifest.experts)]
         self._rng = np.random.default_rng()
 
     @classmethod
@@ -136,12 +144,25 @@ class Policy:
         verify: bool = True,
         experts: Sequence[int] | None = None,
         spinning: bool = False,
+        merged: bool = True,
     ) -> Policy:
-        return cls(load_bundle(bundle_dir, verify=verify), threads=threads, providers=providers, experts=experts, spinning=spinning)
+        manifest = load_bundle(bundle_dir, verify=verify)
+        return cls(manifest, threads=threads, providers=providers, experts=experts, spinning=spinning, merged=merged)
 
     @property
     def loaded_experts(self) -> list[int]:
+        if self.merged is not None:
+            return list(range(self.manifest.num_experts))
         return [k for k, s in enumerate(self.experts) if s is not None]
+
+    def run_expert(self, expert: int, feed: dict[str, np.ndarray]) -> np.ndarray:
+        """Expert ``expert``'s denoising on ``feed`` (the expert graphs' inputs by name): the normalized actions."""
+        if self.merged is not None:
+            return self.merged.run(list(EXPERT_OUTPUTS), {**feed, EXPERT_INDEX_INPUT: np.asarray(expert, np.int64)})[0]
+        session = self.experts[expert]
+        if session is None:
+            raise ConfigError(f"expert {expert} was not loaded (this Policy was loaded with experts={self.loaded_experts})")
+        return session.run(list(EXPERT_OUTPUTS), feed)[0]
 
     @property
     def state_stats(self) -> transforms.NormStats:
@@ -213,14 +234,13 @@ class Policy:
         chosen = int(chosen) if expert is None else int(expert)
         if not 0 <= chosen < len(self.experts):
             raise ObservationError(f"expert {chosen} does not exist; this bundle has {len(self.experts)} expert graphs")
-        session = self.experts[chosen]
-        if session is None:
+        if chosen not in self.loaded_experts:
             raise ConfigError(f"expert {chosen} was not loaded (this Policy was loaded with experts={self.loaded_experts})")
         t3 = clock()
         expert_feed = dict(zip(EXPERT_INPUTS, (noise, prefix_k, prefix_v, prefix_mask, action_prefix, delay)))
         if self.manifest.rtc is None:  # graphs exported before real-time chunking
             expert_feed = {name: expert_feed[name] for name in LEGACY_EXPERT_INPUTS}
-        normalized = session.run(list(EXPERT_OUTPUTS), expert_feed)[0]
+        normalized = self.run_expert(chosen, expert_feed)
         t4 = clock()
         actions = self.transform.joint_targets(normalized, state)
         t5 = clock()
