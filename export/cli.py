@@ -318,6 +318,17 @@ def merge_experts_cmd(bundle: Path = typer.Argument(..., help="A bundle folder w
     )
 
 
+def fuse_bundle_cmd(bundle: Path = typer.Argument(..., help="An fp32 bundle exported with --no-fuse or before the fusions.")):
+    """Rewrite a bundle's graphs into this exporter's fused kernels (no checkpoint needed), checked against them."""
+    from export.fuse_bundle import fuse_bundle
+
+    with console.status("fusing the bundle's graphs"):
+        manifest = fuse_bundle(bundle)
+    record = manifest.parity["fused_against_previous_graphs"]
+    worst = max(record["prefix_max_abs_diff"], *record["expert_max_abs_diff"])
+    console.print(f"fused {bundle}: {record['fusions']}; max abs difference to the graphs it replaced {worst:.1e}")
+
+
 def register(app: typer.Typer) -> None:
     """The `kinrt_edge.commands` entry point: add the training-side commands to the `kinrt-edge` app."""
     commands = (
@@ -326,6 +337,7 @@ def register(app: typer.Typer) -> None:
         ("train", train_cmd),
         ("export", export_cmd),
         ("merge-experts", merge_experts_cmd),
+        ("fuse-bundle", fuse_bundle_cmd),
     )
     for name, fn in commands:
         app.command(name)(clear_errors(needs_training_extra(fn)))
