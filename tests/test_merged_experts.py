@@ -15,7 +15,7 @@ from export.checkpoint import random_checkpoint, save_checkpoint
 from export.exporter import export_bundle
 from export.merged_experts import MERGED_FILE, merge_into_bundle
 from kinrt_edge.cli import app
-from kinrt_edge.core.errors import BundleError, ExportError
+from kinrt_edge.core.errors import BundleError, ExportError, ObservationError
 from kinrt_edge.core.graph_io import CACHE_INPUTS, PREFIX_OUTPUTS, expert_feed
 from kinrt_edge.core.manifest import MANIFEST_NAME, read_manifest
 from kinrt_edge.core.manifest_schema import SCHEMA
@@ -59,6 +59,8 @@ def test_the_export_writes_a_merged_graph_the_runtime_runs_for_every_expert(rtc_
             assert np.abs(chunk - separate.run_expert(k, feed)).max() <= 1e-5, (k, delay)
             np.testing.assert_allclose(chunk[:delay], feed["action_prefix"][:delay], atol=1e-5)  # committed, as given
         assert min(np.abs(c - chunks[0]).max() for c in chunks[1:]) > 1e-3  # the index does pick another expert
+    with pytest.raises(ObservationError, match="expert 4 does not exist; this bundle has 4 expert graphs"):
+        merged.run_expert(4, feed)  # the If chain alone would hand back its placeholder
 
 
 def test_a_subset_of_experts_runs_one_session_per_expert_graph(rtc_bundle):

@@ -157,6 +157,8 @@ class Policy:
 
     def run_expert(self, expert: int, feed: dict[str, np.ndarray]) -> np.ndarray:
         """Expert ``expert``'s denoising on ``feed`` (the expert graphs' inputs by name): the normalized actions."""
+        if not 0 <= expert < self.manifest.num_experts:  # the merged graph's If chain would return its placeholder
+            raise ObservationError(f"expert {expert} does not exist; this bundle has {self.manifest.num_experts} expert graphs")
         if self.merged is not None:
             return self.merged.run(list(EXPERT_OUTPUTS), {**feed, EXPERT_INDEX_INPUT: np.asarray(expert, np.int64)})[0]
         session = self.experts[expert]
@@ -232,10 +234,6 @@ class Policy:
         prefix_k, prefix_v, prefix_mask, probs, chosen = self.prefix.run(list(PREFIX_OUTPUTS), feed)
         t2 = clock()
         chosen = int(chosen) if expert is None else int(expert)
-        if not 0 <= chosen < len(self.experts):
-            raise ObservationError(f"expert {chosen} does not exist; this bundle has {len(self.experts)} expert graphs")
-        if chosen not in self.loaded_experts:
-            raise ConfigError(f"expert {chosen} was not loaded (this Policy was loaded with experts={self.loaded_experts})")
         t3 = clock()
         expert_feed = dict(zip(EXPERT_INPUTS, (noise, prefix_k, prefix_v, prefix_mask, action_prefix, delay)))
         if self.manifest.rtc is None:  # graphs exported before real-time chunking
