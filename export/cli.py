@@ -153,6 +153,9 @@ def train_cmd(
     rtc_max_delay: int = typer.Option(
         0, min=0, help="Training-time real-time chunking: give each chunk's first d <= D actions clean (flow time 0), not in the loss."
     ),
+    rtc_delays: str = typer.Option(
+        "uniform", help="How --rtc-max-delay's d is drawn: uniform over 0..D, or exponential, P(d) ~ e^-d (early actions trained more)."
+    ),
     lerobot_camera: Optional[list[str]] = lerobot_camera_option(),
     lerobot_state: str = typer.Option("observation.state", help=STATE_HELP),
     lerobot_action: str = typer.Option("action", help=ACTION_HELP),
@@ -180,6 +183,7 @@ def train_cmd(
         ema_decay=ema_decay,
         seed=seed,
         rtc_max_delay=rtc_max_delay,
+        rtc_delays=rtc_delays,
         norm_stats=norm_stats,
     )
     keys = lerobot_keys(lerobot_camera, lerobot_state, lerobot_action, units)

@@ -64,6 +64,10 @@ class TrainConfig:
     # training-time real-time chunking (arXiv 2512.05964): each sample's first d ~ U{0..D} actions given clean at
     # flow time 0 and left out of the loss, so at run time the committed actions can be fed the same way; 0 = off
     rtc_max_delay: int = 0
+    # how d is drawn (RTC_DELAYS): uniform over 0..D, or exponential, P(d) ~ e^-d (the training-time RTC code's Kinetix
+    # choice). Uniform supervises action i of a chunk in only (i + 1) / (D + 1) of the samples (the first action in 1
+    # of 21 at D = 20), while at a small run-time delay those first free actions are the ones executed next.
+    rtc_delays: str = "uniform"
     # normalization statistics: "computed" from the frames, or "dataset": a LeRobot dataset's own meta/stats.json
     # (state: mean/std and, when it has them, q01/q99; actions: the absolute joints only, since delta-joint
     # statistics exist only relative to each frame's state and are always computed)
@@ -71,6 +75,15 @@ class TrainConfig:
 
 
 NORM_STATS = ("computed", "dataset")
+RTC_DELAYS = ("uniform", "exponential")
+
+
+def sample_delays(max_delay: int, batch: int, how: str, gen: torch.Generator) -> torch.Tensor:
+    """Each sample's committed-prefix length d in 0..max_delay (training-time RTC), drawn as ``how`` says."""
+    if how == "uniform":
+        return torch.randint(0, max_delay + 1, (batch,), generator=gen)
+    weights = torch.exp(-torch.arange(max_delay + 1, dtype=torch.float64))  # P(d) ~ e^-d
+    return torch.multinomial(weights, batch, replacement=True, generator=gen)
 
 
 @dataclass
@@ -211,7 +224,7 @@ def training_step(model: KinRTPolicy, obs: dict, actions: torch.Tensor, labels: 
     routed = model.router is not None
     router_noise = torch.randn((B, model.cfg.num_experts), generator=gen) * tc.router_noise_std if routed else None
     D = model.cfg.rtc_max_delay
-    delay = torch.randint(0, D + 1, (B,), generator=gen) if D else None
+    delay = sample_delays(D, B, tc.rtc_delays, gen) if D else None
     action_loss, routing = model.loss(
         obs, actions, noise, t, router_noise=router_noise, implicit_routing=tc.routing == "implicit", delay=delay
     )
@@ -258,6 +271,8 @@ def train(
         torch.set_num_threads(threads)
     if tc.routing not in ROUTINGS:
         raise KinRTError(f"--routing must be one of {ROUTINGS}, got {tc.routing!r}")
+    if tc.rtc_delays not in RTC_DELAYS:
+        raise KinRTError(f"--rtc-delays must be one of {RTC_DELAYS}, got {tc.rtc_delays!r}")
     if tc.routing == "kinrt" and labels_path is None:
         raise KinRTError("KinRT routing needs --labels labels.npz from `kinrt-edge cluster`")
     torch.manual_seed(tc.seed)

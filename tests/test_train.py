@@ -10,7 +10,7 @@ import torch
 
 from export.checkpoint import load_checkpoint, random_checkpoint
 from export.clustering import cluster_dataset
-from export.train import TrainConfig, load_training_data, make_batch, train, training_step
+from export.train import TrainConfig, load_training_data, make_batch, sample_delays, train, training_step
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.joints import CAMERA_NAMES
 from kinrt_edge.core.manifest import read_manifest
@@ -205,6 +205,19 @@ def test_rtc_training_leaves_the_committed_actions_out_of_the_loss(dataset):
         other[b, :d] = torch.randn((int(d), actions.shape[-1]), generator=gen)
     assert loss(other) == pytest.approx(loss(noise), abs=1e-7)
     assert loss(other, None) != pytest.approx(loss(noise, None), abs=1e-4)  # without RTC the same noise counts
+
+
+def test_rtc_delays_are_drawn_as_asked_and_an_unknown_way_is_refused(dataset, tmp_path):
+    gen = torch.Generator().manual_seed(0)
+    uniform, exponential = (sample_delays(6, 20_000, how, gen) for how in ("uniform", "exponential"))
+    assert uniform.min() == exponential.min() == 0 and uniform.max() == exponential.max() == 6
+    share = lambda d, x: float((x == d).float().mean())  # noqa: E731
+    assert abs(share(0, uniform) - 1 / 7) < 0.01 and abs(share(6, uniform) - 1 / 7) < 0.01
+    p0 = 1 / sum(np.exp(-np.arange(7)))  # P(d) ~ e^-d: 0.58 at d = 0, a chunk's first action in the loss that often
+    assert abs(share(0, exponential) - p0) < 0.01 and abs(share(1, exponential) - p0 / np.e) < 0.01
+    with pytest.raises(KinRTError, match=r"--rtc-delays must be one of \('uniform', 'exponential'\), got 'gauss'"):
+        train(dataset, dataset / "labels.npz", tmp_path / "x.pt", TrainConfig(preset="tiny", steps=1, rtc_max_delay=4, rtc_delays="gauss"))
+    assert not (tmp_path / "x.pt").exists()
 
 
 def test_rtc_training_scores_the_velocity_that_inference_integrates(dataset):
