@@ -18,11 +18,9 @@ from kinrt_edge.cli import app
 from kinrt_edge.core.errors import BundleError, ExportError, ObservationError
 from kinrt_edge.core.graph_io import CACHE_INPUTS, PREFIX_OUTPUTS, expert_feed
 from kinrt_edge.core.manifest import MANIFEST_NAME, read_manifest
-from kinrt_edge.core.manifest_schema import SCHEMA
+from kinrt_edge.core.manifest_schema import validate
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import Policy
-
-jsonschema = pytest.importorskip("jsonschema")
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +46,7 @@ def test_the_export_writes_a_merged_graph_the_runtime_runs_for_every_expert(rtc_
     m = load_bundle(rtc_bundle)  # verify=True: experts.onnx is listed and hashed
     assert m.merged_experts.file == MERGED_FILE and m.merged_experts.inputs[-1].name == "expert"
     assert m.parity["merged_experts_max_abs_diff"] <= 1e-5
-    jsonschema.validate(json.loads((rtc_bundle / MANIFEST_NAME).read_text()), SCHEMA)
+    validate(json.loads((rtc_bundle / MANIFEST_NAME).read_text()))  # the schema's Draft 2020-12 validator
     merged, separate = Policy.load(rtc_bundle), Policy.load(rtc_bundle, merged=False)
     assert merged.merged is not None and merged.experts == [None] * 4 and merged.loaded_experts == [0, 1, 2, 3]
     assert separate.merged is None and all(s is not None for s in separate.experts)
