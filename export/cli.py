@@ -154,7 +154,7 @@ def train_cmd(
         0, min=0, help="Training-time real-time chunking: give each chunk's first d <= D actions clean (flow time 0), not in the loss."
     ),
     rtc_delays: str = typer.Option(
-        "uniform", help="How --rtc-max-delay's d is drawn: uniform over 0..D, or exponential, P(d) ~ e^-d (early actions trained more)."
+        "uniform", help="How --rtc-max-delay's d is drawn: uniform over 0..D; exponential, P(d) ~ e^-d; mixed, 0 half the time, else 1..D."
     ),
     lerobot_camera: Optional[list[str]] = lerobot_camera_option(),
     lerobot_state: str = typer.Option("observation.state", help=STATE_HELP),

@@ -64,8 +64,8 @@ class TrainConfig:
     # training-time real-time chunking (arXiv 2512.05964): each sample's first d ~ U{0..D} actions given clean at
     # flow time 0 and left out of the loss, so at run time the committed actions can be fed the same way; 0 = off
     rtc_max_delay: int = 0
-    # how d is drawn (RTC_DELAYS): uniform over 0..D, or exponential, P(d) ~ e^-d (the training-time RTC code's Kinetix
-    # choice). Uniform supervises action i of a chunk in only (i + 1) / (D + 1) of the samples (the first action in 1
+    # how d is drawn (RTC_DELAYS): uniform over 0..D; exponential, P(d) ~ e^-d (the training-time RTC code's Kinetix
+    # choice); mixed, d = 0 in half the samples and uniform over 1..D in the rest. Uniform supervises action i of a chunk in only (i + 1) / (D + 1) of the samples (the first action in 1
     # of 21 at D = 20), while at a small run-time delay those first free actions are the ones executed next.
     rtc_delays: str = "uniform"
     # normalization statistics: "computed" from the frames, or "dataset": a LeRobot dataset's own meta/stats.json
@@ -75,14 +75,17 @@ class TrainConfig:
 
 
 NORM_STATS = ("computed", "dataset")
-RTC_DELAYS = ("uniform", "exponential")
+RTC_DELAYS = ("uniform", "exponential", "mixed")
 
 
 def sample_delays(max_delay: int, batch: int, how: str, gen: torch.Generator) -> torch.Tensor:
     """Each sample's committed-prefix length d in 0..max_delay (training-time RTC), drawn as ``how`` says."""
     if how == "uniform":
         return torch.randint(0, max_delay + 1, (batch,), generator=gen)
-    weights = torch.exp(-torch.arange(max_delay + 1, dtype=torch.float64))  # P(d) ~ e^-d
+    if how == "exponential":
+        weights = torch.exp(-torch.arange(max_delay + 1, dtype=torch.float64))  # P(d) ~ e^-d
+    else:  # mixed: every chunk's first action supervised in half the samples, every delay seen in the rest
+        weights = torch.cat([torch.tensor([float(max_delay)]), torch.ones(max_delay)]).double()
     return torch.multinomial(weights, batch, replacement=True, generator=gen)
 
 

@@ -209,13 +209,14 @@ def test_rtc_training_leaves_the_committed_actions_out_of_the_loss(dataset):
 
 def test_rtc_delays_are_drawn_as_asked_and_an_unknown_way_is_refused(dataset, tmp_path):
     gen = torch.Generator().manual_seed(0)
-    uniform, exponential = (sample_delays(6, 20_000, how, gen) for how in ("uniform", "exponential"))
-    assert uniform.min() == exponential.min() == 0 and uniform.max() == exponential.max() == 6
+    uniform, exponential, mixed = (sample_delays(6, 20_000, how, gen) for how in ("uniform", "exponential", "mixed"))
+    assert uniform.min() == exponential.min() == mixed.min() == 0 and uniform.max() == exponential.max() == mixed.max() == 6
     share = lambda d, x: float((x == d).float().mean())  # noqa: E731
     assert abs(share(0, uniform) - 1 / 7) < 0.01 and abs(share(6, uniform) - 1 / 7) < 0.01
     p0 = 1 / sum(np.exp(-np.arange(7)))  # P(d) ~ e^-d: 0.58 at d = 0, a chunk's first action in the loss that often
     assert abs(share(0, exponential) - p0) < 0.01 and abs(share(1, exponential) - p0 / np.e) < 0.01
-    with pytest.raises(KinRTError, match=r"--rtc-delays must be one of \('uniform', 'exponential'\), got 'gauss'"):
+    assert abs(share(0, mixed) - 0.5) < 0.01 and abs(share(6, mixed) - 1 / 12) < 0.01
+    with pytest.raises(KinRTError, match=r"--rtc-delays must be one of \('uniform', 'exponential', 'mixed'\), got 'gauss'"):
         train(dataset, dataset / "labels.npz", tmp_path / "x.pt", TrainConfig(preset="tiny", steps=1, rtc_max_delay=4, rtc_delays="gauss"))
     assert not (tmp_path / "x.pt").exists()
 
