@@ -10,7 +10,8 @@ keeps that measurement). Forms (MERGED_FORMS):
 
   select  the chain returns expert k's raw weights; the graph is the bundle's otherwise. The FFN's
           Concat(shared, expert) then runs per call and its MatMuls have a non-constant B: nothing to prepack.
-  loop    one chain around the whole denoising loop, each branch the full T-step body of expert k. Every
+  loop    one chain around the whole denoising loop, each branch the full T-step body of expert k (the form export
+          writes: export/merged_experts.py, whose helpers the other forms share). Every
           weight-only subexpression (the attention Transposes once, each expert's FFN Concat once per expert) is
           hoisted to the main graph so ORT folds it once; the branches read the folded tensors from the outer scope.
   site    one chain per FFN call (per layer and step); attention stays in the main graph (prepacked once),
