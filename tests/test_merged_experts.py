@@ -20,7 +20,7 @@ from kinrt_edge.core.graph_io import CACHE_INPUTS, PREFIX_OUTPUTS, expert_feed
 from kinrt_edge.core.manifest import MANIFEST_NAME, read_manifest
 from kinrt_edge.core.manifest_schema import validate
 from kinrt_edge.runtime.bundle import load_bundle
-from kinrt_edge.runtime.policy import Policy
+from kinrt_edge.runtime.policy import Policy, expert_threads
 
 
 @pytest.fixture(scope="module")
@@ -115,3 +115,12 @@ def test_the_merged_graph_holds_each_expert_once_and_the_shared_weights_once(tin
     assert locations(merged).count("experts_shared.data") == locations(single).count("experts_shared.data")
     assert sum(n.op_type == "If" for n in merged.node) == 4  # a flat chain, one branch per expert
     assert all(len(t.raw_data) < 1024 for t in merged.initializer)  # no weights of its own: it reads the data files
+
+
+def test_a_dispatch_bound_expert_graph_runs_on_one_thread_and_a_wide_one_on_the_prefix_threads(rtc_bundle):
+    assert expert_threads(64, 2) == 1 and expert_threads(1024, 2) == 2 and expert_threads(1024, None) is None
+    policy, separate = Policy.load(rtc_bundle, threads=2), Policy.load(rtc_bundle, threads=2, merged=False)
+    assert policy.manifest.config.expert_width <= 256  # the tiny preset: dispatch-bound, as the demo is
+    assert policy.prefix.get_session_options().intra_op_num_threads == 2
+    assert policy.merged.get_session_options().intra_op_num_threads == 1
+    assert all(s.get_session_options().intra_op_num_threads == 1 for s in separate.experts)

@@ -70,6 +70,17 @@ def session_options(threads: int | None, spinning: bool = False) -> ort.SessionO
     return opts
 
 
+# At most this expert width, the expert graph is dispatch-bound (~100 small kernels per Euler step), and a second
+# intra-op thread costs more in hand-offs than it computes: at width 64 (demo) one thread ran a chunk 1.29x faster end
+# to end (prefix at 2); at width 1024 (paper) two threads ran the expert graph 1.72x faster (BENCHMARKS.md).
+DISPATCH_BOUND_EXPERT_WIDTH = 256
+
+
+def expert_threads(expert_width: int, threads: int | None) -> int | None:
+    """The expert sessions' intra-op threads: one for a dispatch-bound expert graph, else the prefix's."""
+    return 1 if expert_width <= DISPATCH_BOUND_EXPERT_WIDTH else threads
+
+
 def resolve_providers(providers: list[str] | None) -> list[str]:
     """CPU by default; CUDA/TensorRT when asked for and present in this onnxruntime build."""
     if not providers:
@@ -130,9 +141,10 @@ class Policy:
         _check_contract(self.prefix, manifest)
         loaded = _expert_subset(experts, manifest.num_experts)  # all by default; a subset for memory figures
         use_merged = merged and manifest.merged_experts is not None and len(loaded) == manifest.num_experts
-        self.merged = self._session(manifest.merged_experts, opts) if use_merged else None
+        expert_opts = session_options(expert_threads(manifest.config.expert_width, threads), spinning)
+        self.merged = self._session(manifest.merged_experts, expert_opts) if use_merged else None
         # per expert graph: its own session, or None (not loaded, or run by the merged session)
-        self.experts = [self._session(g, opts) if k in loaded and not use_merged else None for k, g in enumerate(manifest.experts)]
+        self.experts = [self._session(g, expert_opts) if k in loaded and not use_merged else None for k, g in enumerate(manifest.experts)]
         self._rng = np.random.default_rng()
 
     @classmethod
