@@ -23,7 +23,7 @@ from export import bundle_writer, fusions, tokenizer_file
 from export.merged_experts import add_merged_experts
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.core.errors import ExportError
-from kinrt_edge.core.graph_io import CACHE_INPUTS, EXPERT_OUTPUTS, PREFIX_OUTPUTS, expert_feed
+from kinrt_edge.core.graph_io import CACHE_INPUTS, EXPERT_OUTPUTS, LEGACY_EXPERT_INPUTS, PREFIX_OUTPUTS, expert_feed
 from kinrt_edge.core.manifest import Manifest, write_manifest
 from kinrt_edge.core.paligemma_tokenizer import PaliGemmaTokenizer
 from kinrt_edge.runtime.bundle import load_bundle
@@ -58,7 +58,7 @@ def _max_diff(before: Manifest, after: Manifest, samples: int) -> dict:
         noise, committed = rng.standard_normal((horizon, dim)).astype(np.float32), rng.uniform(-1, 1, (horizon, dim)).astype(np.float32)
         for d in delays:
             ex = expert_feed(noise, *(old[n] for n in CACHE_INPUTS), committed, d)
-            feeds.append({k: v for k, v in ex.items() if k in {t.name for t in before.experts[0].inputs}} if legacy else ex)
+            feeds.append({k: ex[k] for k in LEGACY_EXPERT_INPUTS} if legacy else ex)
     del old_prefix, new_prefix
     expert_diff = []
     for old_spec, new_spec in zip(before.experts, after.experts):
