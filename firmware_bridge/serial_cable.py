@@ -58,11 +58,13 @@ class SerialCable:
                 except OSError:  # a side with no opener yet reads EIO (and stays readable): nothing to carry, do not spin
                     time.sleep(0.001)
                     continue
+                # Counted before the write: once the far end can read a byte, the count already holds it.
+                self._carried[direction[fd]] += len(data)
                 try:
                     written = os.write(other[fd], data)
                 except BlockingIOError:
                     written = 0
-                self._carried[direction[fd]] += written
+                self._carried[direction[fd]] -= len(data) - written
                 self.dropped_bytes += len(data) - written
 
     def close(self) -> None:
