@@ -229,6 +229,13 @@ def export_cmd(
         help="Write a quantized variant, checked against fp32 (action error <= 2 % of range, router agreement >= 99 %): "
         "int8 (dynamic), int8-weights or int4 (weight-only, block-wise MatMulNBits). export/quantize.py says more.",
     ),
+    fidelity_data: Optional[Path] = typer.Option(
+        None,
+        exists=True,
+        file_okay=False,
+        help="With --quantize: a held-out demonstration set (ours or LeRobot); the fidelity gate then runs on 16 of its frames, "
+        "what the robot's cameras show, instead of on synthetic observations (recorded beside).",
+    ),
     tokenizer: Optional[Path] = typer.Option(
         None,
         help="PaliGemma SentencePiece model (paligemma_tokenizer.model) to carry in the bundle and prompt with as openpi does. "
@@ -264,6 +271,8 @@ def export_cmd(
             f"using the tokenizer {tokenizer} found next to the checkpoint "
             "(--tokenizer FILE to choose another, --checkpoint-tokenizer to keep the checkpoint's own)"
         )
+    if fidelity_data is not None and not quantize:
+        raise typer.BadParameter("--fidelity-data checks a quantized variant; pass --quantize METHOD with it")
     bundle_writer.check_target(output, force)  # only a bundle or an empty folder is replaced; refused before any work
     bundle_writer.remove_stale_staging(output, ("fp32", *bundle_writer.STAGING_KINDS))
     source = sources.detect(checkpoint)
@@ -295,7 +304,9 @@ def export_cmd(
             release_model=True,  # nothing here runs the torch model after parity: free it before ORT loads the graphs
         )
         if quantize:
-            manifest = quantize_bundle(fp32_dir, output, method=quantize, force=force, progress=lambda msg: status.update(msg))
+            manifest = quantize_bundle(
+                fp32_dir, output, method=quantize, force=force, progress=lambda msg: status.update(msg), fidelity_data=fidelity_data
+            )
     parity = manifest.parity
     console.print(
         f"wrote {output}: prefix + {manifest.num_experts} expert graphs, T={steps}; parity max abs err "
@@ -305,7 +316,7 @@ def export_cmd(
     if quantize:
         f = manifest.fidelity
         console.print(
-            f"{quantize} vs fp32 on {f['samples']} observations: max abs action error {f['max_abs_err']:.2e} "
+            f"{quantize} vs fp32 on {f['samples']} {f.get('observations', 'synthetic observations')}: max abs action error {f['max_abs_err']:.2e} "
             f"({f['max_abs_err_pct_range']:.2f} % of the action range), router agreement {f['router_agreement']:.0%}"
         )
 

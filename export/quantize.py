@@ -2,7 +2,7 @@
 
 Methods (QUANTIZATIONS):
   int8          dynamic: weights of every matrix product with a constant right-hand side int8 (per output channel,
-                symmetric), activations quantized per call and per tensor (uint8); no calibration data needed.
+                symmetric, 7-bit range), activations quantized per call and per tensor (uint8); no calibration data needed.
   int8-weights  weight-only, block-wise (ORT's MatMulNBits, 8 bits, blocks of 32 along the input, symmetric): one
                 scale per 32 weights instead of one per channel; the experts compute in int8 with activations
                 quantized per block of 32 inside the kernel (not per tensor), the prefix in fp32 (ACCURACY_LEVEL).
@@ -10,7 +10,8 @@ Methods (QUANTIZATIONS):
 Attention products (both sides computed) stay fp32, as do the action in/out projections and the router (keep_fp32).
 The graphs keep their names and IO, so the runtime loads a variant like any bundle; the manifest names the method in
 `quantization` and records the variant's fidelity against the fp32 bundle it came from, which must pass the gate
-(max action error <= 2 % of the action range, router agreement >= 99 %) or nothing is written.
+(max action error <= 2 % of the action range, router agreement >= 99 %) or nothing is written: on frames of a
+held-out demonstration set when one is given (`--fidelity-data`), else on seeded synthetic observations.
 
 ORT's quantizers only rewrite a MatMul whose weight is an initializer; the exported graphs
 feed some MatMuls through a Transpose of a weight (nn.Linear layout) or through the
@@ -38,6 +39,7 @@ from onnx import helper, numpy_helper, shape_inference
 from export import bundle_writer, tokenizer_file
 from export.merged_experts import add_merged_experts
 from kinrt_edge.bench import fidelity
+from kinrt_edge.bench.dataset_observations import dataset_observations
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.core.errors import ExportError
 from kinrt_edge.core.manifest import QUANTIZATIONS, Manifest, write_manifest
@@ -49,6 +51,7 @@ QUANTIZED_OPS = ["MatMul"]
 # What `export --quantize` holds every variant to (checked against the fp32 bundle).
 MAX_ERR_PCT_RANGE = 2.0
 MIN_ROUTER_AGREEMENT = 0.99
+DATASET_SEED = 0  # which frames of a held-out set the gate draws
 BLOCK_SIZE = 32  # weight-only methods: one scale per 32 input rows of each output column
 WEIGHT_BITS = {"int8-weights": 8, "int4": 4}
 # MatMulNBits' accuracy_level per graph: 4 computes in int8 (activations quantized per block, the fast CPU path),
@@ -137,8 +140,8 @@ def _drop_dead(g) -> None:
 
 
 def keep_fp32(model: onnx.ModelProto, action_dim: int) -> list[str]:
-    """Weight MatMuls left in fp32: those that read or write the action space (the D-wide in/out
-    projections, where int8 error lands directly on the actions) and those on a single row (the
+    """Weight products left in fp32: MatMuls that read or write the action space (the D-wide in/out
+    projections, where int8 error lands directly on the actions), those on a single row, and every Gemm (the
     router on the pooled prefix, whose argmax is the expert choice). Together well under 1 % of the FLOPs."""
     inferred = shape_inference.infer_shapes(model)
     shapes = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim] for v in [*inferred.graph.input, *inferred.graph.value_info]}
@@ -149,6 +152,8 @@ def keep_fp32(model: onnx.ModelProto, action_dim: int) -> list[str]:
             rows = int(np.prod(shapes.get(node.input[0], [0, 0])[:-1]))
             if action_dim in weights[node.input[1]] or rows == 1:
                 keep.append(node.name)
+        elif node.op_type == "Gemm":  # the router's layers: ORT's dynamic quantizer makes each Gemm a MatMul named so
+            keep += [node.name, f"{node.name}_MatMul"]
     return keep
 
 
@@ -182,6 +187,9 @@ def _dynamic(model: onnx.ModelProto, dst: Path, excluded: list[str]) -> None:
         dst,
         op_types_to_quantize=QUANTIZED_OPS,
         per_channel=True,
+        # 7-bit weights: x86 CPUs without VNNI multiply u8 x s8 pairs into saturating int16 sums, which full-range
+        # weights overflow (shipped bundle on AVX2: 23.5 % of the action range in 8 bits, 6.4 % in 7; BENCHMARKS.md)
+        reduce_range=True,
         weight_type=QuantType.QInt8,
         nodes_to_exclude=excluded,
         use_external_data_format=True,
@@ -216,7 +224,7 @@ def _details(method: str) -> dict:
         }
     return {
         "tool": f"onnxruntime.quantization.quantize_dynamic (onnxruntime {onnxruntime.__version__})",
-        "weights": "int8, symmetric, per output channel",
+        "weights": "int8 in 7 bits (reduce_range: no int16 saturation on CPUs without VNNI), symmetric, per output channel",
         "activations": "uint8, per tensor, computed per call (dynamic)",
     }
 
@@ -230,8 +238,13 @@ def quantize_bundle(
     max_err_pct_range: float = MAX_ERR_PCT_RANGE,
     min_router_agreement: float = MIN_ROUTER_AGREEMENT,
     progress: Callable[[str], None] = lambda msg: None,
+    fidelity_data: str | Path | None = None,
 ) -> Manifest:
-    """An fp32 bundle -> its ``method`` variant in `out_dir`, checked against the fp32 bundle before it is moved into place."""
+    """An fp32 bundle -> its ``method`` variant in `out_dir`, checked against the fp32 bundle before it is moved into place.
+
+    ``fidelity_data``: a held-out demonstration set; the gate is then taken on ``fidelity_samples`` of its frames
+    (what the robot's cameras show; `bench.dataset_observations`), and the seeded synthetic observations' figures
+    are recorded beside it. Without it the synthetic ones gate."""
     if method not in QUANTIZATIONS:
         raise ExportError(f"unknown quantization {method!r}; choose one of {', '.join(QUANTIZATIONS)}")
     out_dir = Path(out_dir)
@@ -240,6 +253,8 @@ def quantize_bundle(
     source = load_bundle(src)
     if source.quantization:
         raise ExportError(f"{src} is already quantized ({source.quantization}); quantize the fp32 bundle it came from")
+    # read before any work: a missing or small set is one clear error, not a failure after quantizing
+    frames = None if fidelity_data is None else dataset_observations(fidelity_data, source, fidelity_samples, seed=DATASET_SEED)
     with bundle_writer.staged_bundle(out_dir) as tmp:
         with tempfile.TemporaryDirectory(dir=tmp.parent, prefix=f".{out_dir.name}.work-") as work:
             D = source.action_dim
@@ -279,16 +294,31 @@ def quantize_bundle(
         fp32, variant = Policy.load(source.root), Policy.load(tmp)
         cameras, state_stats = fp32.manifest.camera_names, fp32.state_stats
         obs = lambda i: observation(i, cameras, state_stats, base_seed=1)
-        figures = fidelity.run_and_compare(variant, fp32, fidelity_samples, obs, fp32.action_stats)
+        figures = {
+            "reference": "fp32 bundle",
+            "seed": 1,
+            **fidelity.run_and_compare(variant, fp32, fidelity_samples, obs, fp32.action_stats),
+        }
+        if frames is not None:
+            progress(f"checking {method} against fp32 on {fidelity_samples} frames of {fidelity_data}")
+            on_frames = fidelity.run_and_compare(variant, fp32, fidelity_samples, frames.__getitem__, fp32.action_stats)
+            figures = {
+                "reference": "fp32 bundle",
+                "observations": f"frames of {Path(fidelity_data).name}",
+                "seed": DATASET_SEED,
+                **on_frames,
+                "synthetic": figures,  # recorded, not gated: a trained router has no preference on smooth noise
+            }
         del fp32, variant
+        where = "synthetic observations" if frames is None else f"frames of {fidelity_data}"
         # `not <=`: a NaN error fails the gate
         if not figures["max_abs_err_pct_range"] <= max_err_pct_range or figures["router_agreement"] < min_router_agreement:
             raise ExportError(
-                f"{method} fidelity too low: max abs action error {figures['max_abs_err_pct_range']:.2f} % of the action range "
-                f"(limit {max_err_pct_range:g} %), router agreement {figures['router_agreement']:.0%} (limit {min_router_agreement:.0%}); "
-                "serve the fp32 bundle"
+                f"{method} fidelity too low on {where}: max abs action error {figures['max_abs_err_pct_range']:.2f} % of the action "
+                f"range (limit {max_err_pct_range:g} %), router agreement {figures['router_agreement']:.0%} (limit "
+                f"{min_router_agreement:.0%}); serve the fp32 bundle"
             )
-        manifest = write_manifest(tmp, replace(manifest, fidelity={"reference": "fp32 bundle", "seed": 1, **figures}))
+        manifest = write_manifest(tmp, replace(manifest, fidelity=figures))
     return replace(manifest, root=out_dir)
 
 

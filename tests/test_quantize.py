@@ -3,6 +3,8 @@ kernels, fidelity recorded and enforced."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -13,6 +15,7 @@ from export.quantize import ACCURACY_LEVEL, WEIGHT_BITS, prepare_for_quantizatio
 from kinrt_edge.bench.sources import classify
 from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ConfigError, ExportError
+from kinrt_edge.data.sources import open_dataset
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import Policy
 
@@ -141,7 +144,9 @@ def test_weight_only_variants_use_block_quantized_kernels(method, tiny_bundle, t
 def test_weight_only_int8_passes_the_gate_that_refuses_int4(tiny_bundle, tmp_path):
     m = quantize_bundle(tiny_bundle, tmp_path / "w8", method="int8-weights")  # the gate on: 2 % of the range, 99 %
     assert m.fidelity["max_abs_err_pct_range"] <= 2.0 and m.fidelity["router_agreement"] >= 0.99
-    with pytest.raises(ExportError, match=r"int4 fidelity too low: max abs action error [\d.]+ % of the action range"):
+    with pytest.raises(
+        ExportError, match=r"int4 fidelity too low on synthetic observations: max abs action error [\d.]+ % of the action range"
+    ):
         quantize_bundle(tiny_bundle, tmp_path / "w4", method="int4")
     assert not (tmp_path / "w4").exists()
 
@@ -150,3 +155,47 @@ def test_unknown_method_is_refused_before_any_work(tiny_bundle, tmp_path):
     with pytest.raises(ExportError, match="unknown quantization 'int2'; choose one of int8, int8-weights, int4"):
         quantize_bundle(tiny_bundle, tmp_path / "q", method="int2")
     assert not (tmp_path / "q").exists()
+
+
+def test_the_router_stays_fp32_in_dynamic_int8(int8_bundle, tiny_bundle):
+    # ORT's dynamic quantizer rewrites each Gemm (the router's layers) into a MatMul it would quantize under a new name
+    fp32_prefix = onnx.load(str(load_bundle(tiny_bundle).path("prefix.onnx")), load_external_data=False)
+    router = [n.name for n in fp32_prefix.graph.node if n.op_type == "Gemm"]
+    assert router
+    nodes = onnx.load(str(load_bundle(int8_bundle).path("prefix.onnx")), load_external_data=False).graph.node
+    integer_ops = {"MatMulInteger", "DynamicQuantizeLinear", "MatMulIntegerToFloat", "DynamicQuantizeMatMul"}
+    assert any(n.op_type in integer_ops for n in nodes)  # the rest of the prefix is int8
+    assert not [n.name for n in nodes if n.op_type in integer_ops and any(n.name.startswith(g) for g in router)]
+
+
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory):
+    """A small recorded demonstration set: the gate's real frames."""
+    from kinrt_edge.sim.collect import collect
+
+    root = tmp_path_factory.mktemp("heldout") / "demos"
+    collect(root, ["press_button"], 1, image_size=32, seed=700)
+    return root
+
+
+def test_the_gate_runs_on_dataset_frames_when_given(tiny_bundle, held_out, tmp_path):
+    m = quantize_bundle(tiny_bundle, tmp_path / "w8", method="int8-weights", fidelity_samples=4, fidelity_data=held_out)
+    f = load_bundle(tmp_path / "w8").fidelity
+    assert f == m.fidelity and f["observations"] == "frames of demos" and f["samples"] == 4
+    assert f["synthetic"]["samples"] == 4 and f["synthetic"]["seed"] == 1  # recorded beside, not gated
+    assert f["max_abs_err_pct_range"] != f["synthetic"]["max_abs_err_pct_range"]  # other inputs, other figures
+    with pytest.raises(ExportError, match="int8-weights fidelity too low on frames of .*demos: max abs action error"):
+        quantize_bundle(
+            tiny_bundle, tmp_path / "strict", method="int8-weights", fidelity_samples=4, fidelity_data=held_out, max_err_pct_range=0.0
+        )
+    assert not (tmp_path / "strict").exists()
+
+
+def test_a_dataset_too_small_for_the_gate_is_refused_before_any_work(tiny_bundle, tiny_checkpoint, held_out, tmp_path):
+    frames = len(open_dataset(held_out))
+    with pytest.raises(ConfigError, match=f"holds {frames} frames, {frames + 1} are wanted; record more episodes"):
+        quantize_bundle(tiny_bundle, tmp_path / "q", method="int8-weights", fidelity_samples=frames + 1, fidelity_data=held_out)
+    assert not (tmp_path / "q").exists()
+    result = CliRunner().invoke(app, ["export", str(tiny_checkpoint), "-o", str(tmp_path / "e"), "--fidelity-data", str(held_out)])
+    assert result.exit_code == 2 and "pass --quantize METHOD with it" in " ".join(re.sub(r"[│╭╮╰╯─]", " ", result.output).split())
+    assert not (tmp_path / "e").exists()

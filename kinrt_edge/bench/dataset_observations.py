@@ -1,0 +1,33 @@
+"""Observations drawn from a recorded demonstration set: what the robot's cameras actually show, for the fidelity gate.
+
+The seeded synthetic observations (`observations.py`) are smooth noise: on them a trained router has no preference
+(top-two margins down to 0.02 on the shipped bundle, against >= 0.6 on held-out demonstration frames), so a gate run
+only on them counts router flips no robot would see and misses errors that real scenes provoke.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from kinrt_edge.bench.observations import Observation
+from kinrt_edge.core import tasks
+from kinrt_edge.core.errors import ConfigError
+from kinrt_edge.data.sources import open_dataset
+
+
+def dataset_observations(root: str | os.PathLike, manifest, count: int, seed: int = 0) -> list[Observation]:
+    """``count`` frames of the demonstration set at ``root``, spread at random over its episodes (``seed``), each with
+    the prompt the bundle was trained with for its task (its manifest's ``task_prompts``; the frame's own prompt
+    for tasks outside the sim's) and its own flow-matching noise seed."""
+    dataset = open_dataset(root, image_size=manifest.image_size)
+    if len(dataset) < count:
+        raise ConfigError(f"{root} holds {len(dataset)} frames, {count} are wanted; record more episodes or ask for fewer frames")
+    rng = np.random.default_rng(seed)
+    observations = []
+    for index in np.sort(rng.choice(len(dataset), size=count, replace=False)):
+        frame = dataset.frame(int(index))
+        prompt = tasks.prompt_for(frame.task, manifest.task_prompts) if frame.task in tasks.PROMPTS else frame.prompt
+        observations.append(Observation(dict(frame.images), prompt, frame.state.astype(np.float32), seed=int(rng.integers(1 << 31))))
+    return observations
