@@ -49,6 +49,16 @@ def tiny_bundle(tiny_checkpoint, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def held_out_demos(tmp_path_factory) -> Path:
+    """A small recorded demonstration set (one press_button episode): real frames for the fidelity gate."""
+    from kinrt_edge.sim.collect import collect
+
+    root = tmp_path_factory.mktemp("heldout") / "demos"
+    collect(root, ["press_button"], 1, image_size=32, seed=700)
+    return root
+
+
+@pytest.fixture(scope="session")
 def tiny_bundle_unfused(tiny_checkpoint, tmp_path_factory) -> Path:
     """`kinrt-edge export --no-fuse` of the tiny checkpoint: the graphs as traced, before export/fusions.py."""
     from typer.testing import CliRunner

@@ -168,34 +168,24 @@ def test_the_router_stays_fp32_in_dynamic_int8(int8_bundle, tiny_bundle):
     assert not [n.name for n in nodes if n.op_type in integer_ops and any(n.name.startswith(g) for g in router)]
 
 
-@pytest.fixture(scope="module")
-def held_out(tmp_path_factory):
-    """A small recorded demonstration set: the gate's real frames."""
-    from kinrt_edge.sim.collect import collect
-
-    root = tmp_path_factory.mktemp("heldout") / "demos"
-    collect(root, ["press_button"], 1, image_size=32, seed=700)
-    return root
-
-
-def test_the_gate_runs_on_dataset_frames_when_given(tiny_bundle, held_out, tmp_path):
-    m = quantize_bundle(tiny_bundle, tmp_path / "w8", method="int8-weights", fidelity_samples=4, fidelity_data=held_out)
+def test_the_gate_runs_on_dataset_frames_when_given(tiny_bundle, held_out_demos, tmp_path):
+    m = quantize_bundle(tiny_bundle, tmp_path / "w8", method="int8-weights", fidelity_samples=4, fidelity_data=held_out_demos)
     f = load_bundle(tmp_path / "w8").fidelity
     assert f == m.fidelity and f["observations"] == "frames of demos" and f["samples"] == 4
     assert f["synthetic"]["samples"] == 4 and f["synthetic"]["seed"] == 1  # recorded beside, not gated
     assert f["max_abs_err_pct_range"] != f["synthetic"]["max_abs_err_pct_range"]  # other inputs, other figures
     with pytest.raises(ExportError, match="int8-weights fidelity too low on frames of .*demos: max abs action error"):
         quantize_bundle(
-            tiny_bundle, tmp_path / "strict", method="int8-weights", fidelity_samples=4, fidelity_data=held_out, max_err_pct_range=0.0
+            tiny_bundle, tmp_path / "strict", method="int8-weights", fidelity_samples=4, fidelity_data=held_out_demos, max_err_pct_range=0.0
         )
     assert not (tmp_path / "strict").exists()
 
 
-def test_a_dataset_too_small_for_the_gate_is_refused_before_any_work(tiny_bundle, tiny_checkpoint, held_out, tmp_path):
-    frames = len(open_dataset(held_out))
+def test_a_dataset_too_small_for_the_gate_is_refused_before_any_work(tiny_bundle, tiny_checkpoint, held_out_demos, tmp_path):
+    frames = len(open_dataset(held_out_demos))
     with pytest.raises(ConfigError, match=f"holds {frames} frames, {frames + 1} are wanted; record more episodes"):
-        quantize_bundle(tiny_bundle, tmp_path / "q", method="int8-weights", fidelity_samples=frames + 1, fidelity_data=held_out)
+        quantize_bundle(tiny_bundle, tmp_path / "q", method="int8-weights", fidelity_samples=frames + 1, fidelity_data=held_out_demos)
     assert not (tmp_path / "q").exists()
-    result = CliRunner().invoke(app, ["export", str(tiny_checkpoint), "-o", str(tmp_path / "e"), "--fidelity-data", str(held_out)])
+    result = CliRunner().invoke(app, ["export", str(tiny_checkpoint), "-o", str(tmp_path / "e"), "--fidelity-data", str(held_out_demos)])
     assert result.exit_code == 2 and "pass --quantize METHOD with it" in " ".join(re.sub(r"[│╭╮╰╯─]", " ", result.output).split())
     assert not (tmp_path / "e").exists()

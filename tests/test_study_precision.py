@@ -1,0 +1,46 @@
+"""`python -m export.studies.precision`: int8 variants compared with fp32 on synthetic observations and on real frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from export.studies.precision import main, study_precision
+
+
+@pytest.fixture(scope="module")
+def report(tiny_bundle, held_out_demos):
+    return study_precision(tiny_bundle, held_out_demos, samples=4, variants=("int8", "int8-8bit-experts", "int8-weights", "static-experts"))
+
+
+def test_every_variant_is_compared_on_both_sets(report):
+    assert list(report["variants"]) == ["int8", "int8-8bit-experts", "int8-weights", "static-experts"]
+    for name, sets in report["variants"].items():
+        assert set(sets) == {"synthetic", "frames"}, name
+        for figures in sets.values():
+            assert figures["samples"] == 4 and 0.0 <= figures["router_agreement"] <= 1.0
+            assert 0.0 < figures["max_abs_err_pct_range"] < 100.0, (name, figures)  # quantized: never exact, never wild
+        assert sets["synthetic"]["max_abs_err_pct_range"] != sets["frames"]["max_abs_err_pct_range"], name
+
+
+def test_int8_in_the_experts_only_leaves_the_router_alone(report):
+    # the prefix (and with it the router) is fp32 in that variant, so the choices are fp32's on every observation
+    assert report["variants"]["int8-8bit-experts"]["frames"]["router_agreement"] == 1.0
+    assert report["variants"]["static-experts"]["synthetic"]["router_agreement"] == 1.0
+
+
+def test_margins_are_probability_gaps(report):
+    for margins in report["margins"].values():
+        assert 0.0 <= margins["min"] <= margins["p5"] <= margins["p50"] <= 1.0
+
+
+def test_command_writes_the_report_and_refuses_unknown_variants(tiny_bundle, held_out_demos, tmp_path, capsys):
+    out = tmp_path / "precision.json"
+    main([str(tiny_bundle), "--data", str(held_out_demos), "--samples", "2", "--variants", "int8-weights", "--json", str(out)])
+    import json
+
+    written = json.loads(out.read_text())
+    assert list(written["variants"]) == ["int8-weights"] and np.isfinite(written["variants"]["int8-weights"]["frames"]["max_abs_err"])
+    with pytest.raises(SystemExit):
+        main([str(tiny_bundle), "--data", str(held_out_demos), "--variants", "int2"])
+    assert "unknown variant(s) int2" in capsys.readouterr().err
