@@ -1,8 +1,8 @@
 """Observations drawn from a recorded demonstration set: what the robot's cameras actually show, for the fidelity gate.
 
 The seeded synthetic observations (`observations.py`) are smooth noise: on them a trained router has no preference
-(top-two margins down to 0.02 on the shipped bundle, against >= 0.6 on held-out demonstration frames), so a gate run
-only on them counts router flips no robot would see and misses errors that real scenes provoke.
+(the shipped bundle's top-two margins: min 0.02, p5 0.10, against min 0.38, p5 0.96 on 64 held-out demonstration
+frames), so a gate run only on them counts router flips no robot would see and misses errors real scenes provoke.
 """
 
 from __future__ import annotations
