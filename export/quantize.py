@@ -175,7 +175,7 @@ def quantize_graph(src: Path, dst: Path, action_dim: int, method: str = "int8", 
     return quantized
 
 
-def _dynamic(model: onnx.ModelProto, dst: Path, excluded: list[str]) -> None:
+def _dynamic(model: onnx.ModelProto, dst: Path, excluded: list[str], reduce_range: bool = True) -> None:
     # Imported here: it costs ~14 MiB of RSS, and the latency studies import this module only to
     # prepare graphs (their memory figures in BENCHMARKS.md are measured without it).
     from onnxruntime.quantization import QuantType, quantize_dynamic
@@ -189,7 +189,7 @@ def _dynamic(model: onnx.ModelProto, dst: Path, excluded: list[str]) -> None:
         per_channel=True,
         # 7-bit weights: x86 CPUs without VNNI multiply u8 x s8 pairs into saturating int16 sums, which full-range
         # weights overflow (shipped bundle on AVX2: 23.5 % of the action range in 8 bits, 6.4 % in 7; BENCHMARKS.md)
-        reduce_range=True,
+        reduce_range=reduce_range,
         weight_type=QuantType.QInt8,
         nodes_to_exclude=excluded,
         use_external_data_format=True,

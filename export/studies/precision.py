@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import tempfile
 from pathlib import Path
 
@@ -51,6 +52,7 @@ VARIANTS = {
     "static-experts": ("int8", "MinMax", "experts"),
 }
 DEFAULT_VARIANTS = ("int8", "int8-8bit", "int8-experts", "int8-weights", "static")
+DYNAMIC = quantize._dynamic  # the exporter's dynamic quantization, before any patching
 CALIBRATION_SEED = 1  # the frames static int8 calibrates on; the compared ones are drawn with seed 0
 
 
@@ -84,27 +86,6 @@ def _keep(where: str, vit_matmuls: int):
         return kept
 
     return keep
-
-
-def _dynamic(reduce_range: bool):
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
-    def run(model: onnx.ModelProto, dst: Path, excluded: list[str]) -> None:
-        prepared = dst.with_name(dst.stem + ".prepared.onnx")
-        onnx.save(model, str(prepared), save_as_external_data=True, location=prepared.name + ".data")
-        quantize_dynamic(
-            prepared,
-            dst,
-            op_types_to_quantize=quantize.QUANTIZED_OPS,
-            per_channel=True,
-            reduce_range=reduce_range,
-            weight_type=QuantType.QInt8,
-            nodes_to_exclude=excluded,
-            use_external_data_format=True,
-            extra_options={"MatMulConstBOnly": True},
-        )
-
-    return run
 
 
 def _static(calibration: str, prefix_feeds: list[dict], expert_feeds: list[dict]):
@@ -199,7 +180,7 @@ def study_precision(bundle: Path, data: Path, samples: int = 64, variants=DEFAUL
             feeds = feeds or calibration_feeds(fp32, dataset_observations(data, manifest, min(samples, 32), seed=CALIBRATION_SEED))
             patches = {"_dynamic": _static(kind, *feeds), "add_merged_experts": lambda root, m: m}
         else:
-            patches = {"_dynamic": _dynamic(reduce_range=kind == "7-bit")} if method == "int8" else {}
+            patches = {"_dynamic": functools.partial(DYNAMIC, reduce_range=kind == "7-bit")} if method == "int8" else {}
         with tempfile.TemporaryDirectory() as tmp, _patched(keep_fp32=_keep(where, vit_matmuls), **patches):
             out = Path(tmp) / name
             quantize.quantize_bundle(
