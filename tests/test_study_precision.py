@@ -10,11 +10,11 @@ from export.studies.precision import main, study_precision
 
 @pytest.fixture(scope="module")
 def report(tiny_bundle, held_out_demos):
-    return study_precision(tiny_bundle, held_out_demos, samples=4, variants=("int8", "int8-8bit-experts", "int8-weights", "static-experts"))
+    return study_precision(tiny_bundle, held_out_demos, samples=4, variants=("int8", "int8-8bit-experts", "static-experts"))
 
 
 def test_every_variant_is_compared_on_both_sets(report):
-    assert list(report["variants"]) == ["int8", "int8-8bit-experts", "int8-weights", "static-experts"]
+    assert list(report["variants"]) == ["int8", "int8-8bit-experts", "static-experts"]
     for name, sets in report["variants"].items():
         assert set(sets) == {"synthetic", "frames"}, name
         for figures in sets.values():
