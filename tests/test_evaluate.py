@@ -84,3 +84,19 @@ def test_eval_runs_the_torch_policy_on_the_same_episodes(tiny_checkpoint, tiny_b
     (torch_entry,) = reports["torch"].values()
     assert list(reports["torch"]) == [f"torch:{tiny_checkpoint.name}"]
     assert torch_entry["tasks"]["pick_box"]["experts"] == reports["bundle"][str(tiny_bundle)]["tasks"]["pick_box"]["experts"]
+
+
+def test_router_accuracy_prompts_as_the_bundle_was_trained(held_out_demos, tmp_path):
+    """The shipped bundle was trained with other words for the tasks than a set recorded today carries (and with
+    fewer prompt tokens than those take): its router is asked with its own prompts, as `run --sim` asks it."""
+    from kinrt_edge.runtime.bundle import default_bundle_dir, load_bundle
+    from kinrt_edge.sim.evaluate import router_accuracy
+
+    shipped = load_bundle(default_bundle_dir())
+    recorded = json.loads((held_out_demos / "dataset.json").read_text())["episodes"][0]["prompt"]
+    assert recorded != shipped.task_prompts["press_button"]
+    labels = tmp_path / "labels.npz"
+    result = CliRunner().invoke(app, ["cluster", str(held_out_demos), "--k", "4", "-o", str(labels)])
+    assert result.exit_code == 0, result.output
+    router = router_accuracy(default_bundle_dir(), held_out_demos, labels, max_frames=40)
+    assert router["frames"] == 40 and set(router["per_task"]) == {"press_button"} and 0.0 <= router["accuracy"] <= 1.0

@@ -28,6 +28,6 @@ def dataset_observations(root: str | os.PathLike, manifest, count: int, seed: in
     observations = []
     for index in np.sort(rng.choice(len(dataset), size=count, replace=False)):
         frame = dataset.frame(int(index))
-        prompt = tasks.prompt_for(frame.task, manifest.task_prompts) if frame.task in tasks.PROMPTS else frame.prompt
+        prompt = tasks.recorded_prompt(frame.task, frame.prompt, manifest.task_prompts)
         observations.append(Observation(dict(frame.images), prompt, frame.state.astype(np.float32), seed=int(rng.integers(1 << 31))))
     return observations

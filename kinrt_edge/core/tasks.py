@@ -59,3 +59,9 @@ def prompt_for(task: str, task_prompts: Mapping[str, str] | None = None) -> str:
     if task not in PROMPTS:
         raise ConfigError(f"unknown task {shorten(task)!r}; choose one of {', '.join(TASK_NAMES)}")
     return PROMPTS[task]
+
+
+def recorded_prompt(task: str, recorded: str, task_prompts: Mapping[str, str] | None = None) -> str:
+    """The prompt to give a bundle with a recorded frame: for the sim's tasks the one the bundle was trained with
+    (`prompt_for`: a dataset recorded since may carry other words for the same task), for any other the recording's."""
+    return prompt_for(task, task_prompts) if task in PROMPTS else recorded

@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from kinrt_edge.core import tasks as task_names
 from kinrt_edge.core.fsio import write_json
 from kinrt_edge.data.archetypes import load_labels
 from kinrt_edge.data.sources import open_dataset
@@ -40,7 +41,9 @@ def router_accuracy(bundle: Path, data_dir: Path, labels_path: Path, max_frames:
     chosen, truth, tasks = [], [], []
     for i in frames:
         frame = dataset.frame(int(i), horizon=labels.horizon)
-        feed = policy.prefix_inputs(frame.images, frame.prompt, frame.state)
+        feed = policy.prefix_inputs(
+            frame.images, task_names.recorded_prompt(frame.task, frame.prompt, policy.manifest.task_prompts), frame.state
+        )
         chosen.append(int(policy.prefix.run(["expert"], feed)[0]))
         truth.append(int(model.predict(frame.action_chunk[None])[0]))
         tasks.append(frame.task)
