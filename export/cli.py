@@ -344,6 +344,19 @@ def fuse_bundle_cmd(bundle: Path = typer.Argument(..., help="An fp32 bundle expo
     console.print(f"fused {bundle}: {record['fusions']}; max abs difference to the graphs it replaced {worst:.1e}")
 
 
+def add_inpainting_cmd(bundle: Path = typer.Argument(..., help="An fp32 bundle exported before real-time chunking.")):
+    """Give a bundle exported before real-time chunking in-graph inpainting of committed actions (no checkpoint needed)."""
+    from export.inpaint_bundle import add_inpainting
+
+    with console.status("adding inpainting to the expert graphs"):
+        manifest = add_inpainting(bundle)
+    record = manifest.parity["inpainting_added"]
+    console.print(
+        f"{bundle}: the expert graphs take up to {manifest.rtc['max_delay']} committed actions (inpainting); at d = 0 "
+        f"max abs difference to the graphs they replaced {max(record['d0_max_abs_diff']):.1e}"
+    )
+
+
 def register(app: typer.Typer) -> None:
     """The `kinrt_edge.commands` entry point: add the training-side commands to the `kinrt-edge` app."""
     commands = (
@@ -353,6 +366,7 @@ def register(app: typer.Typer) -> None:
         ("export", export_cmd),
         ("merge-experts", merge_experts_cmd),
         ("fuse-bundle", fuse_bundle_cmd),
+        ("add-inpainting", add_inpainting_cmd),
     )
     for name, fn in commands:
         app.command(name)(clear_errors(needs_training_extra(fn)))
