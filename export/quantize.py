@@ -59,6 +59,7 @@ WEIGHT_BITS = {"int8-weights": 8, "int4": 4}
 # int8 activations in the prefix flip the router (98.4 %, 2.3 % of the action range), in the experts they do not
 # (100 %, 1.7 %); fp32 compute everywhere gives 1.6 % (BENCHMARKS.md, "Fast precision").
 ACCURACY_LEVEL = {"prefix": 1, "expert": 4}
+_COMPUTE = {1: "fp32", 2: "fp16", 3: "bf16", 4: "int8 with activations quantized per block"}  # MatMulNBits accuracy_level
 
 
 def prepare_for_quantization(model: onnx.ModelProto) -> onnx.ModelProto:
@@ -218,9 +219,9 @@ def _details(method: str) -> dict:
         return {
             "tool": f"onnxruntime.quantization.matmul_nbits_quantizer.MatMulNBitsQuantizer (onnxruntime {onnxruntime.__version__})",
             "weights": f"int{WEIGHT_BITS[method]}, symmetric, blocks of {BLOCK_SIZE} input rows per output column (MatMulNBits)",
-            "activations": "fp32 in and out; inside the kernel the prefix computes in fp32 (accuracy_level 1), the experts in "
-            "int8 with activations quantized per block (accuracy_level 4)",
-            "accuracy_level": ACCURACY_LEVEL,
+            "activations": "fp32 in and out; inside the kernel "
+            + ", ".join(f"the {graph} computes in {_COMPUTE[level]} (accuracy_level {level})" for graph, level in ACCURACY_LEVEL.items()),
+            "accuracy_level": dict(ACCURACY_LEVEL),
         }
     return {
         "tool": f"onnxruntime.quantization.quantize_dynamic (onnxruntime {onnxruntime.__version__})",

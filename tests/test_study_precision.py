@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import export.quantize as quantize
 from export.studies.precision import main, study_precision
 
 
@@ -36,11 +37,33 @@ def test_margins_are_probability_gaps(report):
 
 def test_command_writes_the_report_and_refuses_unknown_variants(tiny_bundle, held_out_demos, tmp_path, capsys):
     out = tmp_path / "precision.json"
-    main([str(tiny_bundle), "--data", str(held_out_demos), "--samples", "2", "--variants", "int8-weights", "--json", str(out)])
+    main([str(tiny_bundle), "--data", str(held_out_demos), "--samples", "2", "--variants", "int8-weights,int8-blocks", "--json", str(out)])
     import json
 
     written = json.loads(out.read_text())
-    assert list(written["variants"]) == ["int8-weights"] and np.isfinite(written["variants"]["int8-weights"]["frames"]["max_abs_err"])
+    assert list(written["variants"]) == ["int8-weights", "int8-blocks"]
+    errors = {name: sets["frames"]["max_abs_err"] for name, sets in written["variants"].items()}
+    assert all(np.isfinite(e) for e in errors.values()), errors
+    # the two differ only in the prefix's MatMulNBits compute (int8 per block in int8-blocks), so their actions differ;
+    # the exporter's accuracy levels are back once the study is done
+    assert errors["int8-blocks"] != errors["int8-weights"]
+    assert quantize.ACCURACY_LEVEL == {"prefix": 1, "expert": 4}
     with pytest.raises(SystemExit):
         main([str(tiny_bundle), "--data", str(held_out_demos), "--variants", "int2"])
     assert "unknown variant(s) int2" in capsys.readouterr().err
+
+
+def test_speed_study_times_fp32_and_each_variant_in_one_run(tiny_bundle, tmp_path, capsys):
+    from export.studies.precision_speed import main as speed_main
+
+    out = tmp_path / "speed.json"
+    speed_main([str(tiny_bundle), "--variants", "int8,int8-blocks", "--rounds", "2", "--json", str(out)])
+    import json
+
+    written = json.loads(out.read_text())
+    assert list(written["ms"]) == ["fp32", "int8", "int8-blocks"] and written["ratio_vs_fp32"]["fp32"] == 1.0
+    assert all(r > 0 and np.isfinite(r) for r in written["ratio_vs_fp32"].values())
+    assert all(ms["n"] == 2 and ms["stages_p50"]["denoise"] > 0 for ms in written["ms"].values())
+    with pytest.raises(SystemExit):
+        speed_main([str(tiny_bundle), "--variants", "static"])
+    assert "untimed variant(s) static" in capsys.readouterr().err

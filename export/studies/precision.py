@@ -13,6 +13,10 @@ tie its choices are there. Variants (VARIANTS): the exporter's methods, and what
   int8-experts        int8 in the expert graphs only, the prefix fp32 (its 8-bit twin: int8-8bit-experts)
   int8-llm-fp32       int8 in the ViT and the experts, the prefix LLM fp32
   int8-weights        the exporter's weight-only method (MatMulNBits; export/quantize.py)
+  int8-blocks         the same with int8 compute in the prefix too (ACCURACY_LEVEL 4 everywhere: activations
+                      quantized per block of 32 inside the kernel)
+  int4                the exporter's 4-bit weight-only method (prefix fp32 arithmetic, experts int8)
+  int4-blocks         4-bit weights, int8 compute everywhere (ACCURACY_LEVEL 4 in the prefix too)
   static              static QDQ int8 calibrated on other frames of the same set (MinMax; static-percentile: the
                       99.999th percentile), per-channel 7-bit weights; static-experts: the expert graphs only
 Static variants are checked without the merged expert graph: QDQ names each activation's scale after its tensor, and
@@ -40,19 +44,23 @@ from kinrt_edge.core.fsio import write_json
 from kinrt_edge.runtime.policy import Policy
 
 VARIANTS = {
-    # name: (method, bits of the dynamic weights or the static calibration, which graphs take int8)
+    # name: (method, bits of the dynamic weights, the static calibration or the weight-only compute, which graphs take int8)
     "int8": ("int8", "7-bit", "all"),
     "int8-8bit": ("int8", "8-bit", "all"),
     "int8-experts": ("int8", "7-bit", "experts"),
     "int8-8bit-experts": ("int8", "8-bit", "experts"),
     "int8-llm-fp32": ("int8", "7-bit", "vit+experts"),
     "int8-weights": ("int8-weights", None, "all"),
+    "int8-blocks": ("int8-weights", "int8 compute", "all"),
+    "int4": ("int4", None, "all"),
+    "int4-blocks": ("int4", "int8 compute", "all"),
     "static": ("int8", "MinMax", "all"),
     "static-percentile": ("int8", "Percentile", "all"),
     "static-experts": ("int8", "MinMax", "experts"),
 }
 DEFAULT_VARIANTS = ("int8", "int8-8bit", "int8-experts", "int8-weights", "static")
 DYNAMIC = quantize._dynamic  # the exporter's dynamic quantization, before any patching
+INT8_COMPUTE = {"prefix": 4, "expert": 4}  # MatMulNBits accuracy_level 4: activations in int8 per block of 32
 CALIBRATION_SEED = 1  # the frames static int8 calibrates on; the compared ones are drawn with seed 0
 
 
@@ -155,6 +163,24 @@ def _patched(**attrs):
             setattr(quantize, name, value)
 
 
+def make_variant(bundle: Path, name: str, out: Path, manifest, calibration=None) -> Path:
+    """Write variant ``name`` of the fp32 bundle to ``out`` with the gate off (its figures are the study's to take).
+    ``calibration()``: the (prefix, expert) feeds static variants calibrate on."""
+    method, kind, where = VARIANTS[name]
+    if kind in ("MinMax", "Percentile"):
+        if calibration is None:
+            raise ValueError(f"{name} is calibrated on recorded frames: give the feeds it calibrates on")
+        patches = {"_dynamic": _static(kind, *calibration()), "add_merged_experts": lambda root, m: m}
+    elif method == "int8":
+        patches = {"_dynamic": functools.partial(DYNAMIC, reduce_range=kind == "7-bit")}
+    else:  # weight-only: the exporter's accuracy levels, or MatMulNBits' int8 compute (level 4) in every graph
+        patches = {"ACCURACY_LEVEL": INT8_COMPUTE} if kind == "int8 compute" else {}
+    vit_matmuls = 1 + 4 * manifest.config.vit_depth  # patch embedding, then per layer: qkv, out, fc1, fc2
+    with _patched(keep_fp32=_keep(where, vit_matmuls), **patches):
+        quantize.quantize_bundle(bundle, out, method=method, fidelity_samples=1, max_err_pct_range=float("inf"), min_router_agreement=0.0)
+    return out
+
+
 def study_precision(bundle: Path, data: Path, samples: int = 64, variants=DEFAULT_VARIANTS, progress=lambda msg: None) -> dict:
     """Margins of the fp32 router on both sets, then each variant's figures on both."""
     fp32 = Policy.load(bundle)
@@ -171,22 +197,13 @@ def study_precision(bundle: Path, data: Path, samples: int = 64, variants=DEFAUL
         },
         "variants": {},
     }
-    feeds = None
-    vit_matmuls = 1 + 4 * manifest.config.vit_depth  # patch embedding, then per layer: qkv, out, fc1, fc2
+    calibration = functools.cache(
+        lambda: calibration_feeds(fp32, dataset_observations(data, manifest, min(samples, 32), seed=CALIBRATION_SEED))
+    )
     for name in variants:
-        method, kind, where = VARIANTS[name]
         progress(f"{name}: quantizing")
-        if kind in ("MinMax", "Percentile"):
-            feeds = feeds or calibration_feeds(fp32, dataset_observations(data, manifest, min(samples, 32), seed=CALIBRATION_SEED))
-            patches = {"_dynamic": _static(kind, *feeds), "add_merged_experts": lambda root, m: m}
-        else:
-            patches = {"_dynamic": functools.partial(DYNAMIC, reduce_range=kind == "7-bit")} if method == "int8" else {}
-        with tempfile.TemporaryDirectory() as tmp, _patched(keep_fp32=_keep(where, vit_matmuls), **patches):
-            out = Path(tmp) / name
-            quantize.quantize_bundle(
-                bundle, out, method=method, fidelity_samples=1, max_err_pct_range=float("inf"), min_router_agreement=0.0
-            )
-            variant = Policy.load(out)
+        with tempfile.TemporaryDirectory() as tmp:
+            variant = Policy.load(make_variant(bundle, name, Path(tmp) / name, manifest, calibration))
             progress(f"{name}: comparing")
             report["variants"][name] = {
                 set_name: fidelity.run_and_compare(variant, fp32, samples, s.__getitem__, fp32.action_stats) for set_name, s in sets.items()
