@@ -82,11 +82,11 @@ def inpainting_graph(model: onnx.ModelProto, steps: int, horizon: int) -> onnx.M
         return f"rtc/{name}"
 
     positions = const("positions", np.arange(horizon, dtype=np.int64)[:, None])  # (H, 1): rows against the delay
-    head = [
+    fixed, after = {}, defaultdict(list)  # x_i -> its inpainted version; the nodes that make it, by what they follow
+    after[chain[0]] = [  # right after the noise's Unsqueeze: whatever makes its axes comes before it
         helper.make_node("Unsqueeze", ["action_prefix", axes], ["rtc/prefix"], name="rtc/prefix"),
         helper.make_node("Less", [positions, "delay"], ["rtc/committed"], name="rtc/committed"),  # (H, 1) bool
     ]
-    fixed, after = {}, defaultdict(list)  # x_i -> its inpainted version; the nodes that make it, by what they follow
     for i, x in enumerate(chain):
         out = f"rtc/x{i}"
         if i < steps:
@@ -103,7 +103,7 @@ def inpainting_graph(model: onnx.ModelProto, steps: int, horizon: int) -> onnx.M
         fixed[x] = out
     for node in graph.node:  # every reader of x_i reads its inpainted version (the new nodes are not in graph.node yet)
         node.input[:] = [fixed.get(name, name) for name in node.input]
-    nodes = list(head)
+    nodes = []
     for node in graph.node:
         nodes.append(node)
         for out in node.output:
