@@ -66,4 +66,4 @@ def test_speed_study_times_fp32_and_each_variant_in_one_run(tiny_bundle, tmp_pat
     assert all(ms["n"] == 2 and ms["stages_p50"]["denoise"] > 0 for ms in written["ms"].values())
     with pytest.raises(SystemExit):
         speed_main([str(tiny_bundle), "--variants", "static"])
-    assert "untimed variant(s) static" in capsys.readouterr().err
+    assert "unknown variant(s) static" in capsys.readouterr().err

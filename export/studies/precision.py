@@ -236,6 +236,14 @@ def table(report: dict) -> Table:
     return t
 
 
+def variant_names(parser: argparse.ArgumentParser, text: str, allowed) -> list[str]:
+    """--variants a,b,... -> the names, or the parser's usage error naming those not in ``allowed``."""
+    names = [v.strip() for v in text.split(",") if v.strip()]
+    if unknown := [v for v in names if v not in allowed]:
+        parser.error(f"unknown variant(s) {', '.join(unknown)}; choose among {', '.join(allowed)}")
+    return names
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m export.studies.precision", description=__doc__.splitlines()[0])
     parser.add_argument("bundle", type=Path)
@@ -244,9 +252,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"comma-separated, among {', '.join(VARIANTS)}")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
-    names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    if unknown := [v for v in names if v not in VARIANTS]:
-        parser.error(f"unknown variant(s) {', '.join(unknown)}; choose among {', '.join(VARIANTS)}")
+    names = variant_names(parser, args.variants, VARIANTS)
     console = Console(stderr=True, width=200)
     with console.status("") as status:
         report = study_precision(args.bundle, args.data, args.samples, names, progress=status.update)

@@ -20,7 +20,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from export.studies.precision import VARIANTS, make_variant
+from export.studies.precision import VARIANTS, make_variant, variant_names
 from export.studies.timing import interleaved
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.core.fsio import write_json
@@ -72,9 +72,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rounds", type=int, default=25)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
-    names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    if unknown := [v for v in names if v not in TIMED]:
-        parser.error(f"unknown or untimed variant(s) {', '.join(unknown)}; choose among {', '.join(TIMED)}")
+    names = variant_names(parser, args.variants, TIMED)  # static variants are not timed here
     console = Console(stderr=True, width=200)
     with console.status("") as status:
         report = time_variants(args.bundle, names, args.threads, args.rounds, progress=status.update)
