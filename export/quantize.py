@@ -57,7 +57,8 @@ WEIGHT_BITS = {"int8-weights": 8, "int4": 4}
 # MatMulNBits' accuracy_level per graph: 4 computes in int8 (activations quantized per block, the fast CPU path),
 # 1 in fp32 from the dequantized weights. Measured on the shipped demo bundle (8-bit weights, 64 observations):
 # int8 activations in the prefix flip the router (98.4 %, 2.3 % of the action range), in the experts they do not
-# (100 %, 1.7 %); fp32 compute everywhere gives 1.6 % (BENCHMARKS.md, "Fast precision").
+# (100 %, 1.7 %); fp32 compute everywhere gives 1.6 % (BENCHMARKS.md, "Fast precision"). On held-out frames level 4 in
+# the prefix keeps the router but misses the gate (2.0 %), and on AVX2 it is slower than fp32 ("Block-wise int8 ...").
 ACCURACY_LEVEL = {"prefix": 1, "expert": 4}
 _COMPUTE = {1: "fp32", 2: "fp16", 3: "bf16", 4: "int8 with activations quantized per block"}  # MatMulNBits accuracy_level
 
