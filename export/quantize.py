@@ -38,6 +38,7 @@ from onnx import helper, numpy_helper, shape_inference
 
 from export import bundle_writer, tokenizer_file
 from export.merged_experts import add_merged_experts
+from export.per_token import quantize_per_token
 from kinrt_edge.bench import fidelity
 from kinrt_edge.bench.dataset_observations import dataset_observations
 from kinrt_edge.bench.observations import observation
@@ -60,6 +61,7 @@ WEIGHT_BITS = {"int8-weights": 8, "int4": 4}
 # (100 %, 1.7 %); fp32 compute everywhere gives 1.6 % (BENCHMARKS.md, "Fast precision"). On held-out frames level 4 in
 # the prefix keeps the router but misses the gate (2.0 %), and on AVX2 it is slower than fp32 ("Block-wise int8 ...").
 ACCURACY_LEVEL = {"prefix": 1, "expert": 4}
+PER_TOKEN_GRAPHS = ("prefix", "expert")  # where int8-tokens quantizes
 _COMPUTE = {1: "fp32", 2: "fp16", 3: "bf16", 4: "int8 with activations quantized per block"}  # MatMulNBits accuracy_level
 
 
@@ -169,6 +171,10 @@ def quantize_graph(src: Path, dst: Path, action_dim: int, method: str = "int8", 
     logging.getLogger().setLevel(logging.ERROR)  # the quantizer's "consider pre-processing" advice: done above
     if method in WEIGHT_BITS:
         _weight_only(model, dst, WEIGHT_BITS[method], ACCURACY_LEVEL[graph], excluded)
+    elif method == "int8-tokens":
+        if graph in PER_TOKEN_GRAPHS:
+            quantize_per_token(model, excluded)
+        onnx.save(model, str(dst), save_as_external_data=True, location=dst.name + ".data")
     else:
         _dynamic(model, dst, excluded)
     quantized = ir.load(dst)
@@ -223,6 +229,13 @@ def _details(method: str) -> dict:
             "activations": "fp32 in and out; inside the kernel "
             + ", ".join(f"the {graph} computes in {_COMPUTE[level]} (accuracy_level {level})" for graph, level in ACCURACY_LEVEL.items()),
             "accuracy_level": dict(ACCURACY_LEVEL),
+        }
+    if method == "int8-tokens":
+        return {
+            "tool": "export/per_token.py (ONNX MatMulInteger, u8 x u8)",
+            "weights": "int8 per output column, symmetric, full 8 bits (stored as uint8, zero point 128)",
+            "activations": "int8 per token (row), symmetric, computed per call (stored as uint8, zero point 128)",
+            "graphs": list(PER_TOKEN_GRAPHS),
         }
     return {
         "tool": f"onnxruntime.quantization.quantize_dynamic (onnxruntime {onnxruntime.__version__})",

@@ -54,6 +54,10 @@ VARIANTS = {
     "int8-blocks": ("int8-weights", "int8 compute", "all"),
     "int4": ("int4", None, "all"),
     "int4-blocks": ("int4", "int8 compute", "all"),
+    "int8-smooth": ("int8", "smooth", "all"),
+    "int8-smooth-prefix": ("int8", "smooth prefix", "all"),
+    "int8-tokens": ("int8-tokens", ("prefix", "expert"), "all"),
+    "int8-tokens-prefix": ("int8-tokens", ("prefix",), "all"),
     "static": ("int8", "MinMax", "all"),
     "static-percentile": ("int8", "Percentile", "all"),
     "static-experts": ("int8", "MinMax", "experts"),
@@ -130,6 +134,18 @@ def _static(calibration: str, prefix_feeds: list[dict], expert_feeds: list[dict]
     return run
 
 
+def _smoothed(prefix_feeds: list[dict], expert_feeds: list[dict], graphs=("prefix", "expert")):
+    from export.smoothing import smooth
+
+    def run(model: onnx.ModelProto, dst: Path, excluded: list[str]) -> None:
+        graph = "prefix" if _is_prefix(model) else "expert"
+        if graph in graphs:
+            model, _ = smooth(model, prefix_feeds if graph == "prefix" else expert_feeds)
+        DYNAMIC(model, dst, excluded)
+
+    return run
+
+
 def calibration_feeds(policy: Policy, observations) -> tuple[list[dict], list[dict]]:
     """Prefix feeds of the observations and the expert graphs' feeds the fp32 prefix makes of them."""
     prefix_feeds, expert_feeds = [], []
@@ -171,6 +187,13 @@ def make_variant(bundle: Path, name: str, out: Path, manifest, calibration=None)
         if calibration is None:
             raise ValueError(f"{name} is calibrated on recorded frames: give the feeds it calibrates on")
         patches = {"_dynamic": _static(kind, *calibration()), "add_merged_experts": lambda root, m: m}
+    elif kind in ("smooth", "smooth prefix"):
+        if calibration is None:
+            raise ValueError(f"{name} is calibrated on recorded frames: give the feeds it calibrates on")
+        graphs = ("prefix",) if kind == "smooth prefix" else ("prefix", "expert")
+        patches = {"_dynamic": _smoothed(*calibration(), graphs=graphs)}
+    elif method == "int8-tokens":
+        patches = {"PER_TOKEN_GRAPHS": kind}
     elif method == "int8":
         patches = {"_dynamic": functools.partial(DYNAMIC, reduce_range=kind == "7-bit")}
     else:  # weight-only: the exporter's accuracy levels, or MatMulNBits' int8 compute (level 4) in every graph

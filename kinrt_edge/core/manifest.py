@@ -38,7 +38,7 @@ MANIFEST_NAME = "manifest.json"
 KIND = "kinrt-bundle"
 FORMAT_VERSION = 2  # 2: config fields stored once (no top-level camera_names/action_mode), typed reader
 
-QUANTIZATIONS = ("int8", "int8-weights", "int4")  # besides None (fp32): export/quantize.py says what each is
+QUANTIZATIONS = ("int8", "int8-weights", "int4", "int8-tokens")  # besides None (fp32): export/quantize.py says what each is
 # The prefix graph's metadata key holding the digest of what the graphs were exported for (`contract_digest`).
 CONTRACT_KEY = "kinrt.contract_sha256"
 

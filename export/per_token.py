@@ -1,0 +1,91 @@
+"""Int8 matrix products with one activation scale per token (row), exact on CPUs without VNNI.
+
+ORT's dynamic quantizer (DynamicQuantizeMatMul) gives a whole activation matrix one scale: image and text tokens of
+very different sizes share it, and on the shipped bundle's frames that costs 5.3 % of the action range. One scale per
+row costs 1.9 % (BENCHMARKS.md, "Per-token int8"). ORT's integer products take only a scalar zero point for the
+activations, so the rows are quantized symmetrically and the graph does the scaling around a MatMulInteger:
+
+    s   = max|x| over the row / 127                         (per token)
+    u   = round(x / s) + 128                                 uint8, zero point 128
+    y   = (MatMulInteger(u, W_u8, 128, 128) as float) * s * s_w
+
+Weights are int8 per output column (s_w = max|W| / 127), stored as uint8 with zero point 128. Both sides unsigned:
+MLAS's u8 x u8 kernels widen to 16 bits before multiplying, so full 8-bit weights are exact on AVX2, where its
+u8 x s8 kernels add products in saturating int16 (why the dynamic method uses 7-bit weights) and its s8 x s8 kernels
+are 2-3x slower than fp32 (measured in the same BENCHMARKS.md section).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+
+LEVELS = 127  # symmetric int8: -127..127 on both sides
+ZERO_POINT = 128
+
+
+def _weight_u8(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """fp32 weight (K, N) -> (uint8 weight with zero point 128, per-column scale (N,))."""
+    scale = np.abs(w).max(axis=0) / LEVELS
+    scale[scale == 0] = 1.0
+    q = np.clip(np.round(w / scale), -LEVELS, LEVELS).astype(np.int16) + ZERO_POINT
+    return q.astype(np.uint8), scale.astype(np.float32)
+
+
+def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.ModelProto:
+    """Every MatMul with an initializer weight, but those named in ``excluded``, as the per-token integer product
+    (in place; returns the model). A weight read by several MatMuls is quantized once."""
+    g = model.graph
+    inits = {t.name: t for t in g.initializer}
+    shared = {
+        "levels": np.array(LEVELS, np.float32),
+        "zero_point_f": np.array(ZERO_POINT, np.float32),
+        "zero_point": np.array(ZERO_POINT, np.uint8),
+        "axes": np.array([-1], np.int64),
+        "tiny": np.array(1e-30, np.float32),  # an all-zero row gets a scale, not a division by 0
+    }
+    names = {key: f"per_token.{key}" for key in shared}
+    g.initializer.extend(numpy_helper.from_array(value, names[key]) for key, value in shared.items())
+    opset = next(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
+
+    def reduce_max(x: str, y: str) -> onnx.NodeProto:  # axes became an input in opset 18
+        if opset >= 18:
+            return helper.make_node("ReduceMax", [x, names["axes"]], [y], keepdims=1)
+        return helper.make_node("ReduceMax", [x], [y], axes=[-1], keepdims=1)
+
+    quantized: dict[str, tuple[str, str]] = {}
+    nodes = []
+    for node in g.node:
+        if node.op_type != "MatMul" or node.input[1] not in inits or node.name in excluded:
+            nodes.append(node)
+            continue
+        w = node.input[1]
+        if w not in quantized:
+            q, scale = _weight_u8(numpy_helper.to_array(inits[w]).astype(np.float32))
+            quantized[w] = (f"{w}.u8", f"{w}.scale")
+            g.initializer.extend([numpy_helper.from_array(q, quantized[w][0]), numpy_helper.from_array(scale, quantized[w][1])])
+        w_u8, w_scale = quantized[w]
+        x, y = node.input[0], node.output[0]
+        p = f"{node.name or y}.per_token"
+        nodes += [
+            helper.make_node("Abs", [x], [f"{p}.abs"]),
+            reduce_max(f"{p}.abs", f"{p}.max"),
+            helper.make_node("Max", [f"{p}.max", names["tiny"]], [f"{p}.max_"]),
+            helper.make_node("Div", [f"{p}.max_", names["levels"]], [f"{p}.scale"]),
+            helper.make_node("Div", [x, f"{p}.scale"], [f"{p}.scaled"]),
+            helper.make_node("Round", [f"{p}.scaled"], [f"{p}.rounded"]),
+            helper.make_node("Add", [f"{p}.rounded", names["zero_point_f"]], [f"{p}.shifted"]),
+            helper.make_node("Cast", [f"{p}.shifted"], [f"{p}.u8"], to=onnx.TensorProto.UINT8),
+            helper.make_node("MatMulInteger", [f"{p}.u8", w_u8, names["zero_point"], names["zero_point"]], [f"{p}.int32"]),
+            helper.make_node("Cast", [f"{p}.int32"], [f"{p}.float"], to=onnx.TensorProto.FLOAT),
+            helper.make_node("Mul", [f"{p}.float", f"{p}.scale"], [f"{p}.row_scaled"]),
+            helper.make_node("Mul", [f"{p}.row_scaled", w_scale], [y], name=node.name),
+        ]
+    del g.node[:]
+    g.node.extend(nodes)
+    used = {i for n in g.node for i in n.input}
+    keep = [t for t in g.initializer if t.name in used]  # the fp32 weights now quantized
+    del g.initializer[:]
+    g.initializer.extend(keep)
+    return model
