@@ -227,7 +227,8 @@ def export_cmd(
     quantize: Optional[QuantizationName] = typer.Option(
         None,
         help="Write a quantized variant, checked against fp32 (action error <= 2 % of range, router agreement >= 99 %): "
-        "int8 (dynamic), int8-weights or int4 (weight-only, block-wise MatMulNBits). export/quantize.py says more.",
+        "int8 (dynamic), int8-weights or int4 (weight-only, block-wise MatMulNBits), int8-tokens (per-token activations in "
+        "the prefix). export/quantize.py says more.",
     ),
     fidelity_data: Optional[Path] = typer.Option(
         None,

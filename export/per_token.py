@@ -3,11 +3,11 @@
 ORT's dynamic quantizer (DynamicQuantizeMatMul) gives a whole activation matrix one scale: image and text tokens of
 very different sizes share it, and on the shipped bundle's frames that costs 5.3 % of the action range. One scale per
 row costs 1.9 % (BENCHMARKS.md, "Per-token int8"). ORT's integer products take only a scalar zero point for the
-activations, so the rows are quantized symmetrically and the graph does the scaling around a MatMulInteger:
+activations, so the rows are quantized symmetrically and the graph does the scaling around the integer product:
 
     s   = max|x| over the row / 127                         (per token)
     u   = round(x / s) + 128                                 uint8, zero point 128
-    y   = (MatMulInteger(u, W_u8, 128, 128) as float) * s * s_w
+    y   = MatMulIntegerToFloat(u, W_u8, zero points 128, scales 1 and s_w) * s
 
 Weights are int8 per output column (s_w = max|W| / 127), stored as uint8 with zero point 128. Both sides unsigned:
 MLAS's u8 x u8 kernels widen to 16 bits before multiplying, so full 8-bit weights are exact on AVX2, where its
@@ -43,11 +43,14 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
         "zero_point_f": np.array(ZERO_POINT, np.float32),
         "zero_point": np.array(ZERO_POINT, np.uint8),
         "axes": np.array([-1], np.int64),
+        "one": np.array(1.0, np.float32),
         "tiny": np.array(1e-30, np.float32),  # an all-zero row gets a scale, not a division by 0
     }
     names = {key: f"per_token.{key}" for key in shared}
     g.initializer.extend(numpy_helper.from_array(value, names[key]) for key, value in shared.items())
     opset = next(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
+    if not any(o.domain == "com.microsoft" for o in model.opset_import):
+        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
 
     def reduce_max(x: str, y: str) -> onnx.NodeProto:  # axes became an input in opset 18
         if opset >= 18:
@@ -77,10 +80,14 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
             helper.make_node("Round", [f"{p}.scaled"], [f"{p}.rounded"]),
             helper.make_node("Add", [f"{p}.rounded", names["zero_point_f"]], [f"{p}.shifted"]),
             helper.make_node("Cast", [f"{p}.shifted"], [f"{p}.u8"], to=onnx.TensorProto.UINT8),
-            helper.make_node("MatMulInteger", [f"{p}.u8", w_u8, names["zero_point"], names["zero_point"]], [f"{p}.int32"]),
-            helper.make_node("Cast", [f"{p}.int32"], [f"{p}.float"], to=onnx.TensorProto.FLOAT),
-            helper.make_node("Mul", [f"{p}.float", f"{p}.scale"], [f"{p}.row_scaled"]),
-            helper.make_node("Mul", [f"{p}.row_scaled", w_scale], [y], name=node.name),
+            # the integer product and the weights' column scale in one kernel (5 % faster than MatMulInteger, Cast, Mul)
+            helper.make_node(
+                "MatMulIntegerToFloat",
+                [f"{p}.u8", w_u8, names["one"], w_scale, names["zero_point"], names["zero_point"]],
+                [f"{p}.column_scaled"],
+                domain="com.microsoft",
+            ),
+            helper.make_node("Mul", [f"{p}.column_scaled", f"{p}.scale"], [y], name=node.name),
         ]
     del g.node[:]
     g.node.extend(nodes)

@@ -7,6 +7,9 @@ Methods (QUANTIZATIONS):
                 scale per 32 weights instead of one per channel; the experts compute in int8 with activations
                 quantized per block of 32 inside the kernel (not per tensor), the prefix in fp32 (ACCURACY_LEVEL).
   int4          the same with 4-bit weights (half the weight bytes again, coarser).
+  int8-tokens   the prefix graph's products in int8 with one activation scale per token (row) instead of per tensor,
+                8-bit weights per output column, both sides unsigned so AVX2 computes them exactly (export/per_token.py);
+                the expert graphs stay fp32 (PER_TOKEN_GRAPHS).
 Attention products (both sides computed) stay fp32, as do the action in/out projections and the router (keep_fp32).
 The graphs keep their names and IO, so the runtime loads a variant like any bundle; the manifest names the method in
 `quantization` and records the variant's fidelity against the fp32 bundle it came from, which must pass the gate
@@ -61,7 +64,9 @@ WEIGHT_BITS = {"int8-weights": 8, "int4": 4}
 # (100 %, 1.7 %); fp32 compute everywhere gives 1.6 % (BENCHMARKS.md, "Fast precision"). On held-out frames level 4 in
 # the prefix keeps the router but misses the gate (2.0 %), and on AVX2 it is slower than fp32 ("Block-wise int8 ...").
 ACCURACY_LEVEL = {"prefix": 1, "expert": 4}
-PER_TOKEN_GRAPHS = ("prefix", "expert")  # where int8-tokens quantizes
+# Where int8-tokens quantizes: the prefix (84 % of a paper-width chunk). Per-token int8 in the experts as well doubles
+# the action error on the shipped bundle's frames (BENCHMARKS.md, "Per-token int8").
+PER_TOKEN_GRAPHS = ("prefix",)
 _COMPUTE = {1: "fp32", 2: "fp16", 3: "bf16", 4: "int8 with activations quantized per block"}  # MatMulNBits accuracy_level
 
 

@@ -36,7 +36,7 @@ def test_each_row_gets_its_own_scale():
     x = (rng.standard_normal((1, 6, 64)) * np.array([1e-3, 1e-2, 1, 10, 100, 1])[None, :, None]).astype(np.float32)
     for opset in (17, 18):  # ReduceMax's axes: attribute before 18, input from 18
         model = quantize_per_token(_matmul_model(w, [1, 6, 64], opset), excluded=[])
-        assert {n.op_type for n in model.graph.node} >= {"MatMulInteger", "ReduceMax"}
+        assert {n.op_type for n in model.graph.node} >= {"MatMulIntegerToFloat", "ReduceMax"}
         assert not any(n.op_type == "MatMul" for n in model.graph.node) and not any(t.name == "w" for t in model.graph.initializer)
         y = _run(model, x)
         s_x = np.abs(x).max(-1, keepdims=True) / 127
@@ -73,7 +73,7 @@ def test_int8_tokens_bundle(tiny_bundle, tmp_path):
     assert [g.inputs for g in m.experts] == [g.inputs for g in f.experts] and m.prefix.outputs == f.prefix.outputs
     for name, graph in (("prefix.onnx", "prefix"), ("expert_0.onnx", "expert")):
         ops = {n.op_type for n in onnx.load(str(m.path(name)), load_external_data=False).graph.node}
-        assert ("MatMulInteger" in ops) == (graph in PER_TOKEN_GRAPHS), (name, ops)
+        assert ("MatMulIntegerToFloat" in ops) == (graph in PER_TOKEN_GRAPHS), (name, ops)
         assert "DynamicQuantizeLinear" not in ops  # no per-tensor activation scale anywhere
     assert "per token" in m.quantization_details["activations"]
     q, p = Policy.load(m.root), Policy.load(tiny_bundle)

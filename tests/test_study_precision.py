@@ -37,17 +37,31 @@ def test_margins_are_probability_gaps(report):
 
 def test_command_writes_the_report_and_refuses_unknown_variants(tiny_bundle, held_out_demos, tmp_path, capsys):
     out = tmp_path / "precision.json"
-    main([str(tiny_bundle), "--data", str(held_out_demos), "--samples", "2", "--variants", "int8-weights,int8-blocks", "--json", str(out)])
+    main(
+        [
+            str(tiny_bundle),
+            "--data",
+            str(held_out_demos),
+            "--samples",
+            "2",
+            "--variants",
+            "int8-weights,int8-blocks,int8-tokens,int8-tokens-everywhere",
+            "--json",
+            str(out),
+        ]
+    )
     import json
 
     written = json.loads(out.read_text())
-    assert list(written["variants"]) == ["int8-weights", "int8-blocks"]
+    assert list(written["variants"]) == ["int8-weights", "int8-blocks", "int8-tokens", "int8-tokens-everywhere"]
     errors = {name: sets["frames"]["max_abs_err"] for name, sets in written["variants"].items()}
     assert all(np.isfinite(e) for e in errors.values()), errors
     # the two differ only in the prefix's MatMulNBits compute (int8 per block in int8-blocks), so their actions differ;
     # the exporter's accuracy levels are back once the study is done
     assert errors["int8-blocks"] != errors["int8-weights"]
     assert quantize.ACCURACY_LEVEL == {"prefix": 1, "expert": 4}
+    # per-token int8 in the expert graphs too changes the actions again; the exporter's choice is back afterwards
+    assert errors["int8-tokens-everywhere"] != errors["int8-tokens"] and quantize.PER_TOKEN_GRAPHS == ("prefix",)
     with pytest.raises(SystemExit):
         main([str(tiny_bundle), "--data", str(held_out_demos), "--variants", "int2"])
     assert "unknown variant(s) int2" in capsys.readouterr().err

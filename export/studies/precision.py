@@ -12,11 +12,14 @@ tie its choices are there. Variants (VARIANTS): the exporter's methods, and what
   int8-8bit           the same with full 8-bit weights (u8 x s8 sums saturate in int16 on CPUs without VNNI)
   int8-experts        int8 in the expert graphs only, the prefix fp32 (its 8-bit twin: int8-8bit-experts)
   int8-llm-fp32       int8 in the ViT and the experts, the prefix LLM fp32
+  int8-prefix         int8 in the prefix graph only, the experts fp32
   int8-weights        the exporter's weight-only method (MatMulNBits; export/quantize.py)
   int8-blocks         the same with int8 compute in the prefix too (ACCURACY_LEVEL 4 everywhere: activations
                       quantized per block of 32 inside the kernel)
   int4                the exporter's 4-bit weight-only method (prefix fp32 arithmetic, experts int8)
   int4-blocks         4-bit weights, int8 compute everywhere (ACCURACY_LEVEL 4 in the prefix too)
+  int8-tokens         the exporter's per-token method (export/per_token.py: one activation scale per row, 8-bit
+                      weights, in the prefix graph); int8-tokens-everywhere: in the expert graphs too
   static              static QDQ int8 calibrated on other frames of the same set (MinMax; static-percentile: the
                       99.999th percentile), per-channel 7-bit weights; static-experts: the expert graphs only
 Static variants are checked without the merged expert graph: QDQ names each activation's scale after its tensor, and
@@ -44,20 +47,20 @@ from kinrt_edge.core.fsio import write_json
 from kinrt_edge.runtime.policy import Policy
 
 VARIANTS = {
-    # name: (method, bits of the dynamic weights, the static calibration or the weight-only compute, which graphs take int8)
+    # name: (method, bits of the dynamic weights | the static calibration | the weight-only compute | the graphs int8-tokens
+    # quantizes, which graphs take int8)
     "int8": ("int8", "7-bit", "all"),
     "int8-8bit": ("int8", "8-bit", "all"),
     "int8-experts": ("int8", "7-bit", "experts"),
     "int8-8bit-experts": ("int8", "8-bit", "experts"),
     "int8-llm-fp32": ("int8", "7-bit", "vit+experts"),
+    "int8-prefix": ("int8", "7-bit", "prefix"),
     "int8-weights": ("int8-weights", None, "all"),
     "int8-blocks": ("int8-weights", "int8 compute", "all"),
     "int4": ("int4", None, "all"),
     "int4-blocks": ("int4", "int8 compute", "all"),
-    "int8-smooth": ("int8", "smooth", "all"),
-    "int8-smooth-prefix": ("int8", "smooth prefix", "all"),
-    "int8-tokens": ("int8-tokens", ("prefix", "expert"), "all"),
-    "int8-tokens-prefix": ("int8-tokens", ("prefix",), "all"),
+    "int8-tokens": ("int8-tokens", ("prefix",), "all"),
+    "int8-tokens-everywhere": ("int8-tokens", ("prefix", "expert"), "all"),
     "static": ("int8", "MinMax", "all"),
     "static-percentile": ("int8", "Percentile", "all"),
     "static-experts": ("int8", "MinMax", "experts"),
@@ -92,9 +95,11 @@ def _keep(where: str, vit_matmuls: int):
 
     def keep(model: onnx.ModelProto, action_dim: int) -> list[str]:
         kept = base(model, action_dim)
-        if _is_prefix(model) and where != "all":
+        if _is_prefix(model) and where in ("experts", "vit+experts"):
             matmuls = _weight_matmuls(model)
             kept += matmuls if where == "experts" else matmuls[vit_matmuls:]  # the ViT's come first in the graph
+        elif not _is_prefix(model) and where == "prefix":
+            kept += _weight_matmuls(model)
         return kept
 
     return keep
@@ -130,18 +135,6 @@ def _static(calibration: str, prefix_feeds: list[dict], expert_feeds: list[dict]
             calibrate_method=getattr(CalibrationMethod, calibration),
             extra_options={"MatMulConstBOnly": True},
         )
-
-    return run
-
-
-def _smoothed(prefix_feeds: list[dict], expert_feeds: list[dict], graphs=("prefix", "expert")):
-    from export.smoothing import smooth
-
-    def run(model: onnx.ModelProto, dst: Path, excluded: list[str]) -> None:
-        graph = "prefix" if _is_prefix(model) else "expert"
-        if graph in graphs:
-            model, _ = smooth(model, prefix_feeds if graph == "prefix" else expert_feeds)
-        DYNAMIC(model, dst, excluded)
 
     return run
 
@@ -187,11 +180,6 @@ def make_variant(bundle: Path, name: str, out: Path, manifest, calibration=None)
         if calibration is None:
             raise ValueError(f"{name} is calibrated on recorded frames: give the feeds it calibrates on")
         patches = {"_dynamic": _static(kind, *calibration()), "add_merged_experts": lambda root, m: m}
-    elif kind in ("smooth", "smooth prefix"):
-        if calibration is None:
-            raise ValueError(f"{name} is calibrated on recorded frames: give the feeds it calibrates on")
-        graphs = ("prefix",) if kind == "smooth prefix" else ("prefix", "expert")
-        patches = {"_dynamic": _smoothed(*calibration(), graphs=graphs)}
     elif method == "int8-tokens":
         patches = {"PER_TOKEN_GRAPHS": kind}
     elif method == "int8":

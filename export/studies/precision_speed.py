@@ -26,7 +26,7 @@ from kinrt_edge.bench.observations import observation
 from kinrt_edge.core.fsio import write_json
 from kinrt_edge.runtime.policy import Policy
 
-TIMED = [name for name, (_, kind, _) in VARIANTS.items() if kind not in ("MinMax", "Percentile", "smooth", "smooth prefix")]
+TIMED = [name for name, (_, kind, _) in VARIANTS.items() if kind not in ("MinMax", "Percentile")]
 DEFAULT_VARIANTS = ("int8", "int8-weights", "int8-blocks", "int4-blocks")
 
 
