@@ -156,6 +156,9 @@ def train_cmd(
     rtc_delays: str = typer.Option(
         "uniform", help="How --rtc-max-delay's d is drawn: uniform over 0..D; exponential, P(d) ~ e^-d; mixed, 0 half the time, else 1..D."
     ),
+    rtc_prefix_noise: float = typer.Option(
+        0.0, help="With --rtc-max-delay: std of a per-sample offset and drift added to the committed actions (normalized units)."
+    ),
     lerobot_camera: Optional[list[str]] = lerobot_camera_option(),
     lerobot_state: str = typer.Option("observation.state", help=STATE_HELP),
     lerobot_action: str = typer.Option("action", help=ACTION_HELP),
@@ -184,6 +187,7 @@ def train_cmd(
         seed=seed,
         rtc_max_delay=rtc_max_delay,
         rtc_delays=rtc_delays,
+        rtc_prefix_noise=rtc_prefix_noise,
         norm_stats=norm_stats,
     )
     keys = lerobot_keys(lerobot_camera, lerobot_state, lerobot_action, units)

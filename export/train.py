@@ -68,6 +68,10 @@ class TrainConfig:
     # choice); mixed, d = 0 in half the samples and uniform over 1..D in the rest. Uniform supervises action i of a chunk in only (i + 1) / (D + 1) of the samples (the first action in 1
     # of 21 at D = 20), while at a small run-time delay those first free actions are the ones executed next.
     rtc_delays: str = "uniform"
+    # std (normalized action units) of an offset and a drift per sample and joint added to the committed actions, not
+    # to the free actions' target: at run time the commitments come from the previous chunk, planned from an older
+    # observation, so a model that only ever saw the demonstrator's own next actions there may trust them too much
+    rtc_prefix_noise: float = 0.0
     # normalization statistics: "computed" from the frames, or "dataset": a LeRobot dataset's own meta/stats.json
     # (state: mean/std and, when it has them, q01/q99; actions: the absolute joints only, since delta-joint
     # statistics exist only relative to each frame's state and are always computed)
@@ -76,6 +80,13 @@ class TrainConfig:
 
 NORM_STATS = ("computed", "dataset")
 RTC_DELAYS = ("uniform", "exponential", "mixed")
+
+
+def prefix_offsets(shape, std: float, gen: torch.Generator) -> torch.Tensor:
+    """(B, H, D): per sample and joint a constant offset plus a drift growing linearly to the same std at the chunk's end."""
+    B, H, D = shape
+    offset, drift = (torch.randn((B, 1, D), generator=gen) * std for _ in range(2))
+    return offset + drift * (torch.arange(H, dtype=torch.float32) / H)[None, :, None]
 
 
 def sample_delays(max_delay: int, batch: int, how: str, gen: torch.Generator) -> torch.Tensor:
@@ -228,8 +239,9 @@ def training_step(model: KinRTPolicy, obs: dict, actions: torch.Tensor, labels: 
     router_noise = torch.randn((B, model.cfg.num_experts), generator=gen) * tc.router_noise_std if routed else None
     D = model.cfg.rtc_max_delay
     delay = sample_delays(D, B, tc.rtc_delays, gen) if D else None
+    offset = prefix_offsets(actions.shape, tc.rtc_prefix_noise, gen) if D and tc.rtc_prefix_noise > 0 else None
     action_loss, routing = model.loss(
-        obs, actions, noise, t, router_noise=router_noise, implicit_routing=tc.routing == "implicit", delay=delay
+        obs, actions, noise, t, router_noise=router_noise, implicit_routing=tc.routing == "implicit", delay=delay, prefix_offset=offset
     )
     router_loss = torch.zeros(())
     accuracy = float("nan")
@@ -274,6 +286,10 @@ def train(
         torch.set_num_threads(threads)
     if tc.routing not in ROUTINGS:
         raise KinRTError(f"--routing must be one of {ROUTINGS}, got {tc.routing!r}")
+    if tc.rtc_prefix_noise < 0 or (tc.rtc_prefix_noise > 0 and not tc.rtc_max_delay):
+        raise KinRTError(
+            f"--rtc-prefix-noise must be >= 0 and needs --rtc-max-delay, got {tc.rtc_prefix_noise} with D = {tc.rtc_max_delay}"
+        )
     if tc.rtc_delays not in RTC_DELAYS:
         raise KinRTError(f"--rtc-delays must be one of {RTC_DELAYS}, got {tc.rtc_delays!r}")
     if tc.routing == "kinrt" and labels_path is None:

@@ -10,7 +10,7 @@ import torch
 
 from export.checkpoint import load_checkpoint, random_checkpoint
 from export.clustering import cluster_dataset
-from export.train import TrainConfig, load_training_data, make_batch, sample_delays, train, training_step
+from export.train import TrainConfig, load_training_data, make_batch, prefix_offsets, sample_delays, train, training_step
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.joints import CAMERA_NAMES
 from kinrt_edge.core.manifest import read_manifest
@@ -219,6 +219,26 @@ def test_rtc_delays_are_drawn_as_asked_and_an_unknown_way_is_refused(dataset, tm
     with pytest.raises(KinRTError, match=r"--rtc-delays must be one of \('uniform', 'exponential', 'mixed'\), got 'gauss'"):
         train(dataset, dataset / "labels.npz", tmp_path / "x.pt", TrainConfig(preset="tiny", steps=1, rtc_max_delay=4, rtc_delays="gauss"))
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_a_prefix_offset_moves_the_committed_actions_only(dataset, tmp_path):
+    model = random_checkpoint("tiny", seed=0, rtc_max_delay=8).model.train()
+    data = load_training_data(dataset, dataset / "labels.npz", model.cfg, model.cfg.horizon)
+    obs, actions = make_batch(data, np.arange(4))
+    gen = torch.Generator().manual_seed(1)
+    noise, t = torch.randn(actions.shape, generator=gen), torch.full((4,), 0.7)
+    offset = prefix_offsets(actions.shape, 0.1, gen)
+    loss = lambda d, o: model.loss(obs, actions, noise, t, delay=d, prefix_offset=o)[0].item()  # noqa: E731
+    nothing_committed = torch.zeros(4, dtype=torch.long)
+    assert loss(nothing_committed, offset) == loss(nothing_committed, None)  # only committed actions move
+    committed = torch.tensor([2, 3, 8, 5])
+    assert loss(committed, torch.zeros_like(offset)) == loss(committed, None)
+    assert loss(committed, offset) != pytest.approx(loss(committed, None), abs=1e-6)  # the free actions see it
+    # an offset and a drift per sample and joint: constant in time but for the drift, std about 0.1 at the start
+    many = prefix_offsets((4000, 10, 3), 0.1, gen)
+    assert abs(float(many[:, 0].std()) - 0.1) < 0.005 and float((many[:, 1:] - many[:, :-1]).std(dim=1).max()) < 1e-6
+    with pytest.raises(KinRTError, match="--rtc-prefix-noise must be >= 0 and needs --rtc-max-delay"):
+        train(dataset, dataset / "labels.npz", tmp_path / "x.pt", TrainConfig(preset="tiny", steps=1, rtc_prefix_noise=0.1))
 
 
 def test_rtc_training_scores_the_velocity_that_inference_integrates(dataset):
