@@ -1,8 +1,8 @@
 """Int8 matrix products with one activation scale per token (row), exact on CPUs without VNNI.
 
-ORT's dynamic quantizer (DynamicQuantizeMatMul) gives a whole activation matrix one scale: image and text tokens of
-very different sizes share it, and on the shipped bundle's frames that costs 5.3 % of the action range. One scale per
-row costs 1.9 % (BENCHMARKS.md, "Per-token int8"). ORT's integer products take only a scalar zero point for the
+ORT's dynamic quantizer (DynamicQuantizeMatMul) gives a whole activation matrix one scale (with 7-bit weights, the
+exporter's choice so that AVX2 does not saturate). In the shipped bundle's prefix that costs 5.0 % of the action range on its frames; one scale per row
+and 8-bit weights, 1.7 % (BENCHMARKS.md, "Per-token int8"). ORT's integer products take only a scalar zero point for the
 activations, so the rows are quantized symmetrically and the graph does the scaling around the integer product:
 
     s   = max|x| over the row / 127                         (per token)
@@ -10,9 +10,9 @@ activations, so the rows are quantized symmetrically and the graph does the scal
     y   = MatMulIntegerToFloat(u, W_u8, zero points 128, scales 1 and s_w) * s
 
 Weights are int8 per output column (s_w = max|W| / 127), stored as uint8 with zero point 128. Both sides unsigned:
-MLAS's u8 x u8 kernels widen to 16 bits before multiplying, so full 8-bit weights are exact on AVX2, where its
-u8 x s8 kernels add products in saturating int16 (why the dynamic method uses 7-bit weights) and its s8 x s8 kernels
-are 2-3x slower than fp32 (measured in the same BENCHMARKS.md section).
+ORT's u8 x u8 product is exact with full 8-bit weights on AVX2 (every byte at +-127 in tests/test_per_token.py), where
+its u8 x s8 kernels add pairs of products in saturating int16 (why the dynamic method keeps 7-bit weights) and its
+s8 x s8 product, exact too, is 2-3x slower than fp32 (the same BENCHMARKS.md section).
 """
 
 from __future__ import annotations

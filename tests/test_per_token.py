@@ -82,3 +82,15 @@ def test_int8_tokens_bundle(tiny_bundle, tmp_path):
     state = p.state_stats.mean.astype(np.float32)
     a, b = q.infer(images, "pick box", state, seed=3, expert=0), p.infer(images, "pick box", state, seed=3, expert=0)
     assert 0 < np.abs(a.normalized_actions - b.normalized_actions).max() < 0.1
+
+
+def test_the_kernel_study_finds_the_unsigned_product_exact(capsys):
+    from export.studies.integer_kernels import main, study
+
+    report = study(m=8, k=64, n=16, threads=1, rounds=1)
+    kernels = report["kernels"]
+    assert kernels["u8 x u8"]["max_abs_diff_from_exact"] == kernels["s8 x s8"]["max_abs_diff_from_exact"] == 0
+    assert "max_abs_diff_from_exact" in kernels["u8 x s8"]  # exact on VNNI, saturated on AVX2: reported, not assumed
+    assert all(len(k["ms"]) == 1 and k["median_ms"] > 0 for k in kernels.values())
+    main(["--m", "4", "--k", "32", "--n", "8", "--threads", "1", "--rounds", "1"])
+    assert "fp32 / kernel" in capsys.readouterr().out
