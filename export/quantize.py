@@ -64,8 +64,8 @@ WEIGHT_BITS = {"int8-weights": 8, "int4": 4}
 # (100 %, 1.7 %); fp32 compute everywhere gives 1.6 % (BENCHMARKS.md, "Fast precision"). On held-out frames level 4 in
 # the prefix keeps the router but misses the gate (2.0 %), and on AVX2 it is slower than fp32 ("Block-wise int8 ...").
 ACCURACY_LEVEL = {"prefix": 1, "expert": 4}
-# Where int8-tokens quantizes: the prefix (84 % of a paper-width chunk). Per-token int8 in the experts as well doubles
-# the action error on the shipped bundle's frames (BENCHMARKS.md, "Per-token int8").
+# Where int8-tokens quantizes: the prefix (84 % of a paper-width chunk). Per-token int8 in the experts as well takes the
+# action error on the shipped bundle's frames from 1.7 to 2.4 % of the range, over the gate (BENCHMARKS.md, "Per-token int8").
 PER_TOKEN_GRAPHS = ("prefix",)
 _COMPUTE = {1: "fp32", 2: "fp16", 3: "bf16", 4: "int8 with activations quantized per block"}  # MatMulNBits accuracy_level
 
@@ -237,7 +237,7 @@ def _details(method: str) -> dict:
         }
     if method == "int8-tokens":
         return {
-            "tool": "export/per_token.py (ONNX MatMulInteger, u8 x u8)",
+            "tool": "export/per_token.py (com.microsoft MatMulIntegerToFloat, u8 x u8)",
             "weights": "int8 per output column, symmetric, full 8 bits (stored as uint8, zero point 128)",
             "activations": "int8 per token (row), symmetric, computed per call (stored as uint8, zero point 128)",
             "graphs": list(PER_TOKEN_GRAPHS),
