@@ -159,6 +159,10 @@ def train_cmd(
     rtc_prefix_noise: float = typer.Option(
         0.0, help="With --rtc-max-delay: std of a per-sample offset and drift added to the committed actions (normalized units)."
     ),
+    rtc_noise_recovery: int = typer.Option(
+        0,
+        help="With --rtc-prefix-noise: over how many actions after the commitments the target fades from their offset back to the demonstration.",
+    ),
     lerobot_camera: Optional[list[str]] = lerobot_camera_option(),
     lerobot_state: str = typer.Option("observation.state", help=STATE_HELP),
     lerobot_action: str = typer.Option("action", help=ACTION_HELP),
@@ -188,6 +192,7 @@ def train_cmd(
         rtc_max_delay=rtc_max_delay,
         rtc_delays=rtc_delays,
         rtc_prefix_noise=rtc_prefix_noise,
+        rtc_noise_recovery=rtc_noise_recovery,
         norm_stats=norm_stats,
     )
     keys = lerobot_keys(lerobot_camera, lerobot_state, lerobot_action, units)

@@ -479,15 +479,12 @@ class KinRTPolicy(nn.Module):
         router_noise=None,
         implicit_routing=False,
         delay=None,
-        prefix_offset=None,
     ):
         """Flow-matching loss: x_t = t*noise + (1-t)*a, target noise - a. Returns (loss, routing).
 
         KinRT (default): the router reads the prefix through a stop-gradient and is trained by its own
         supervised loss. ``implicit_routing``: no stop-gradient, the router learns from the action loss only.
         ``delay`` (B,): training-time RTC, the first ``delay`` actions given clean at time 0 and left out of the loss.
-        ``prefix_offset`` (B, H, D): added to those committed actions only (the free actions' target stays the
-        demonstration's), as a run's commitments come from a chunk planned earlier, not from the demonstrator.
         """
         k, v, mask, routing = self.prefix(
             **obs, router_noise=router_noise, detach_router=not implicit_routing, straight_through=implicit_routing
@@ -495,8 +492,6 @@ class KinRTPolicy(nn.Module):
         committed = self.committed(delay, actions.shape[0])
         tt = t[:, None, None] if committed is None else torch.where(committed, 0.0, t[:, None, None])  # (B, 1 | H, 1)
         x_t = tt * noise + (1 - tt) * actions
-        if committed is not None and prefix_offset is not None:
-            x_t = torch.where(committed, actions + prefix_offset, x_t)
         positions, allowed = self.suffix_geometry(mask)
         ffns = self.moe_ffns(routing[2] if routing else None)
         pred = self.velocity(x_t, k, v, positions, allowed, self.modulations(t if committed is None else tt[..., 0]), ffns)

@@ -6,8 +6,11 @@ and 8-bit weights, 1.7 % (BENCHMARKS.md, "Per-token int8"). ORT's integer produc
 activations, so the rows are quantized symmetrically and the graph does the scaling around the integer product:
 
     s   = max|x| over the row / 127                         (per token)
-    u   = round(x / s) + 128                                 uint8, zero point 128
+    u   = QuantizeLinear(x, s, 128, axis = rows)             uint8: round(x / s) + 128 in one pass
     y   = MatMulIntegerToFloat(u, W_u8, zero points 128, scales 1 and s_w) * s
+
+QuantizeLinear takes one scale per row only along an axis of a matrix, so x is seen as (rows, K) (its shape is
+static in the exported graphs); products that read the same x (Q, K and V; gate and up) share its quantization.
 
 Weights are int8 per output column (s_w = max|W| / 127), stored as uint8 with zero point 128. Both sides unsigned:
 ORT's u8 x u8 product is exact with full 8-bit weights on AVX2 (every byte at +-127 in tests/test_per_token.py), where
@@ -20,6 +23,9 @@ from __future__ import annotations
 import numpy as np
 import onnx
 from onnx import helper, numpy_helper
+
+from export.graph_shapes import value_shapes
+from kinrt_edge.core.errors import ExportError
 
 LEVELS = 127  # symmetric int8: -127..127 on both sides
 ZERO_POINT = 128
@@ -45,6 +51,7 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
         "axes": np.array([-1], np.int64),
         "one": np.array(1.0, np.float32),
         "tiny": np.array(1e-30, np.float32),  # an all-zero row gets a scale, not a division by 0
+        "flat": np.array([-1], np.int64),
     }
     names = {key: f"per_token.{key}" for key in shared}
     g.initializer.extend(numpy_helper.from_array(value, names[key]) for key, value in shared.items())
@@ -57,7 +64,42 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
             return helper.make_node("ReduceMax", [x, names["axes"]], [y], keepdims=1)
         return helper.make_node("ReduceMax", [x], [y], axes=[-1], keepdims=1)
 
+    shapes = value_shapes(model)
+
+    def constant(value: np.ndarray, name: str) -> str:
+        g.initializer.append(numpy_helper.from_array(value, name))
+        return name
+
+    def quantize_rows(x: str) -> tuple[list[onnx.NodeProto], str, str, int]:
+        """Nodes that quantize x per row: (nodes, x as uint8 (rows, K), row scales (rows, 1), rows)."""
+        shape = shapes.get(x)
+        if not shape or 0 in shape:
+            raise ExportError(f"int8-tokens needs static activation shapes; {x!r} has shape {shape}: export with fixed input sizes")
+        rows, p = int(np.prod(shape[:-1])), f"{x}.per_token"
+        matrix = x
+        nodes = []
+        if len(shape) != 2:
+            nodes.append(
+                helper.make_node("Reshape", [x, constant(np.array([rows, shape[-1]], np.int64), f"{p}.matrix_shape")], [f"{p}.matrix"])
+            )
+            matrix = f"{p}.matrix"
+        nodes += [
+            helper.make_node("Abs", [matrix], [f"{p}.abs"]),
+            reduce_max(f"{p}.abs", f"{p}.max"),
+            helper.make_node("Max", [f"{p}.max", names["tiny"]], [f"{p}.max_"]),
+            helper.make_node("Div", [f"{p}.max_", names["levels"]], [f"{p}.scale"]),
+            helper.make_node("Reshape", [f"{p}.scale", names["flat"]], [f"{p}.scale_rows"]),
+            helper.make_node(
+                "QuantizeLinear",
+                [matrix, f"{p}.scale_rows", constant(np.full(rows, ZERO_POINT, np.uint8), f"{p}.zero_points")],
+                [f"{p}.u8"],
+                axis=0,
+            ),
+        ]
+        return nodes, f"{p}.u8", f"{p}.scale", rows
+
     quantized: dict[str, tuple[str, str]] = {}
+    rows_of: dict[str, tuple[str, str]] = {}
     nodes = []
     for node in g.node:
         if node.op_type != "MatMul" or node.input[1] not in inits or node.name in excluded:
@@ -70,25 +112,26 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
             g.initializer.extend([numpy_helper.from_array(q, quantized[w][0]), numpy_helper.from_array(scale, quantized[w][1])])
         w_u8, w_scale = quantized[w]
         x, y = node.input[0], node.output[0]
+        if x not in rows_of:
+            quantize, u8, scale, _ = quantize_rows(x)
+            nodes += quantize
+            rows_of[x] = (u8, scale)
+        u8, scale = rows_of[x]
         p = f"{node.name or y}.per_token"
+        shape = shapes[x][:-1] + [int(inits[w].dims[-1])]
+        product = y if len(shape) == 2 else f"{p}.rows_out"
         nodes += [
-            helper.make_node("Abs", [x], [f"{p}.abs"]),
-            reduce_max(f"{p}.abs", f"{p}.max"),
-            helper.make_node("Max", [f"{p}.max", names["tiny"]], [f"{p}.max_"]),
-            helper.make_node("Div", [f"{p}.max_", names["levels"]], [f"{p}.scale"]),
-            helper.make_node("Div", [x, f"{p}.scale"], [f"{p}.scaled"]),
-            helper.make_node("Round", [f"{p}.scaled"], [f"{p}.rounded"]),
-            helper.make_node("Add", [f"{p}.rounded", names["zero_point_f"]], [f"{p}.shifted"]),
-            helper.make_node("Cast", [f"{p}.shifted"], [f"{p}.u8"], to=onnx.TensorProto.UINT8),
             # the integer product and the weights' column scale in one kernel (5 % faster than MatMulInteger, Cast, Mul)
             helper.make_node(
                 "MatMulIntegerToFloat",
-                [f"{p}.u8", w_u8, names["one"], w_scale, names["zero_point"], names["zero_point"]],
+                [u8, w_u8, names["one"], w_scale, names["zero_point"], names["zero_point"]],
                 [f"{p}.column_scaled"],
                 domain="com.microsoft",
             ),
-            helper.make_node("Mul", [f"{p}.column_scaled", f"{p}.scale"], [y], name=node.name),
+            helper.make_node("Mul", [f"{p}.column_scaled", scale], [product], name=node.name),
         ]
+        if product != y:
+            nodes.append(helper.make_node("Reshape", [product, constant(np.array(shape, np.int64), f"{p}.shape")], [y]))
     del g.node[:]
     g.node.extend(nodes)
     used = {i for n in g.node for i in n.input}

@@ -37,9 +37,10 @@ import numpy as np
 import onnx
 import onnx_ir as ir
 import onnxruntime
-from onnx import helper, numpy_helper, shape_inference
+from onnx import helper, numpy_helper
 
 from export import bundle_writer, tokenizer_file
+from export.graph_shapes import value_shapes
 from export.merged_experts import add_merged_experts
 from export.per_token import quantize_per_token
 from kinrt_edge.bench import fidelity
@@ -152,8 +153,7 @@ def keep_fp32(model: onnx.ModelProto, action_dim: int) -> list[str]:
     """Weight products left in fp32: MatMuls that read or write the action space (the D-wide in/out
     projections, where int8 error lands directly on the actions), those on a single row, and every Gemm (the
     router on the pooled prefix, whose argmax is the expert choice). Together well under 1 % of the FLOPs."""
-    inferred = shape_inference.infer_shapes(model)
-    shapes = {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim] for v in [*inferred.graph.input, *inferred.graph.value_info]}
+    shapes = value_shapes(model)
     weights = {t.name: list(t.dims) for t in model.graph.initializer}
     keep = []
     for node in model.graph.node:
@@ -310,26 +310,32 @@ def quantize_bundle(
         if source.merged_experts is not None:  # the variant's own merged graph, of its quantized expert graphs
             manifest = add_merged_experts(tmp, manifest)
         write_manifest(tmp, manifest)
-        progress(f"checking {method} against fp32 on {fidelity_samples} seeded observations")
-        fp32, variant = Policy.load(source.root), Policy.load(tmp)
-        cameras, state_stats = fp32.manifest.camera_names, fp32.state_stats
-        obs = lambda i: observation(i, cameras, state_stats, base_seed=1)
-        figures = {
-            "reference": "fp32 bundle",
-            "seed": 1,
-            **fidelity.run_and_compare(variant, fp32, fidelity_samples, obs, fp32.action_stats),
-        }
+        # One policy in memory at a time: the fp32 chunks first, then the variant's (a full-size fp32 prefix session
+        # alone is 11.3 GiB, so the two side by side do not fit a 24 GiB machine).
+        progress(f"fp32 chunks on {fidelity_samples} seeded observations" + ("" if frames is None else f" and frames of {fidelity_data}"))
+        fp32 = Policy.load(source.root)
+        cameras, state_stats, action_stats = fp32.manifest.camera_names, fp32.state_stats, fp32.action_stats
+        sets = {"synthetic": lambda i: observation(i, cameras, state_stats, base_seed=1)}
         if frames is not None:
-            progress(f"checking {method} against fp32 on {fidelity_samples} frames of {fidelity_data}")
-            on_frames = fidelity.run_and_compare(variant, fp32, fidelity_samples, frames.__getitem__, fp32.action_stats)
+            sets["frames"] = frames.__getitem__
+        references = {name: fidelity.outputs_of(fp32, fidelity_samples, s) for name, s in sets.items()}
+        del fp32
+        progress(f"checking {method} against them")
+        variant = Policy.load(tmp)
+        found = {
+            name: fidelity.compare(variant, fidelity.outputs_of(variant, fidelity_samples, s), references[name], s, action_stats)
+            for name, s in sets.items()
+        }
+        del variant
+        figures = {"reference": "fp32 bundle", "seed": 1, **found["synthetic"]}
+        if frames is not None:
             figures = {
                 "reference": "fp32 bundle",
                 "observations": f"frames of {Path(fidelity_data).name}",
                 "seed": DATASET_SEED,
-                **on_frames,
+                **found["frames"],
                 "synthetic": figures,  # recorded, not gated: a trained router has no preference on smooth noise
             }
-        del fp32, variant
         where = "synthetic observations" if frames is None else f"frames of {fidelity_data}"
         # `not <=`: a NaN error fails the gate
         if not figures["max_abs_err_pct_range"] <= max_err_pct_range or figures["router_agreement"] < min_router_agreement:

@@ -72,6 +72,9 @@ class TrainConfig:
     # to the free actions' target: at run time the commitments come from the previous chunk, planned from an older
     # observation, so a model that only ever saw the demonstrator's own next actions there may trust them too much
     rtc_prefix_noise: float = 0.0
+    # with rtc_prefix_noise: over how many free actions the target fades from the displaced last commitment back to the
+    # demonstration (0 = the target stays the demonstration's, so the model learns to jump back at the switch)
+    rtc_noise_recovery: int = 0
     # normalization statistics: "computed" from the frames, or "dataset": a LeRobot dataset's own meta/stats.json
     # (state: mean/std and, when it has them, q01/q99; actions: the absolute joints only, since delta-joint
     # statistics exist only relative to each frame's state and are always computed)
@@ -82,11 +85,18 @@ NORM_STATS = ("computed", "dataset")
 RTC_DELAYS = ("uniform", "exponential", "mixed")
 
 
-def prefix_offsets(shape, std: float, gen: torch.Generator) -> torch.Tensor:
-    """(B, H, D): per sample and joint a constant offset plus a drift growing linearly to the same std at the chunk's end."""
+def commitment_offsets(delay: torch.Tensor, shape, std: float, recovery: int, gen: torch.Generator) -> torch.Tensor:
+    """(B, H, D), added to the chunk the loss sees. On each sample's first ``delay`` actions (its commitments): per
+    joint a constant offset plus a drift growing linearly to the same std at the chunk's end. After them: with
+    ``recovery`` R > 0, the last commitment's displacement fading linearly to 0 over R actions (the path back to the
+    demonstration that a robot displaced that way would take), else 0 (the free actions' target stays the demonstration's)."""
     B, H, D = shape
     offset, drift = (torch.randn((B, 1, D), generator=gen) * std for _ in range(2))
-    return offset + drift * (torch.arange(H, dtype=torch.float32) / H)[None, :, None]
+    displaced = offset + drift * (torch.arange(H, dtype=torch.float32) / H)[None, :, None]
+    i, d = torch.arange(H)[None, :], delay.reshape(B, 1)
+    last = displaced.gather(1, (d - 1).clamp(min=0)[..., None].expand(B, 1, D)) * (d > 0)[..., None]  # (B, 1, D), 0 at d = 0
+    fade = (1 - (i - d + 1) / (recovery + 1)).clamp(min=0)  # R/(R+1) on the first free action, 0 from the (R+1)th on
+    return torch.where((i < d)[..., None], displaced, last * fade[..., None])
 
 
 def sample_delays(max_delay: int, batch: int, how: str, gen: torch.Generator) -> torch.Tensor:
@@ -239,9 +249,10 @@ def training_step(model: KinRTPolicy, obs: dict, actions: torch.Tensor, labels: 
     router_noise = torch.randn((B, model.cfg.num_experts), generator=gen) * tc.router_noise_std if routed else None
     D = model.cfg.rtc_max_delay
     delay = sample_delays(D, B, tc.rtc_delays, gen) if D else None
-    offset = prefix_offsets(actions.shape, tc.rtc_prefix_noise, gen) if D and tc.rtc_prefix_noise > 0 else None
+    if D and tc.rtc_prefix_noise > 0:
+        actions = actions + commitment_offsets(delay, actions.shape, tc.rtc_prefix_noise, tc.rtc_noise_recovery, gen)
     action_loss, routing = model.loss(
-        obs, actions, noise, t, router_noise=router_noise, implicit_routing=tc.routing == "implicit", delay=delay, prefix_offset=offset
+        obs, actions, noise, t, router_noise=router_noise, implicit_routing=tc.routing == "implicit", delay=delay
     )
     router_loss = torch.zeros(())
     accuracy = float("nan")
@@ -289,6 +300,10 @@ def train(
     if tc.rtc_prefix_noise < 0 or (tc.rtc_prefix_noise > 0 and not tc.rtc_max_delay):
         raise KinRTError(
             f"--rtc-prefix-noise must be >= 0 and needs --rtc-max-delay, got {tc.rtc_prefix_noise} with D = {tc.rtc_max_delay}"
+        )
+    if tc.rtc_noise_recovery < 0 or (tc.rtc_noise_recovery > 0 and not tc.rtc_prefix_noise):
+        raise KinRTError(
+            f"--rtc-noise-recovery must be >= 0 and needs --rtc-prefix-noise, got {tc.rtc_noise_recovery} with SIGMA = {tc.rtc_prefix_noise}"
         )
     if tc.rtc_delays not in RTC_DELAYS:
         raise KinRTError(f"--rtc-delays must be one of {RTC_DELAYS}, got {tc.rtc_delays!r}")

@@ -208,8 +208,8 @@ def test_fidelity_reports_nan_not_zero(tiny_bundle):
     o = obs(0)
     ref = policy.infer(o.images, o.prompt, o.state, seed=o.seed)
     nan_actions = dataclasses.replace(ref, actions=np.full_like(ref.actions, np.nan), normalized_actions=np.full_like(ref.actions, np.nan))
-    figures = fidelity.compare(policy, policy, [nan_actions, ref], [ref, ref], obs, policy.action_stats)
+    figures = fidelity.compare(policy, [nan_actions, ref], [ref, ref], obs, policy.action_stats)
     assert np.isnan(figures["max_abs_err"]) and np.isnan(figures["max_abs_err_pct_range"])
     nan_router = dataclasses.replace(ref, router_probs=np.full_like(ref.router_probs, np.nan))
-    figures = fidelity.compare(policy, policy, [nan_router], [ref], obs, policy.action_stats)
+    figures = fidelity.compare(policy, [nan_router], [ref], obs, policy.action_stats)
     assert figures["router_agreement"] == 0.0  # argmax of NaN is 0 on both sides: that is not agreement

@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 import onnx
 import onnxruntime as ort
+import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from export.per_token import ZERO_POINT, quantize_per_token
 from export.quantize import PER_TOKEN_GRAPHS, quantize_bundle
+from kinrt_edge.core.errors import ExportError
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import Policy
 
@@ -64,6 +66,34 @@ def test_excluded_products_stay_fp32():
     w = np.eye(8, dtype=np.float32)
     model = quantize_per_token(_matmul_model(w, [1, 2, 8], 18), excluded=["product"])
     assert [n.op_type for n in model.graph.node] == ["MatMul"]
+
+
+def test_products_of_one_input_share_its_quantization():
+    """Q, K and V read the same x: one row quantization feeds all three, and each equals its product made alone."""
+    rng = np.random.default_rng(3)
+    ws = [rng.standard_normal((32, n)).astype(np.float32) for n in (16, 8, 8)]
+    x = rng.standard_normal((2, 5, 32)).astype(np.float32)
+    nodes = [helper.make_node("MatMul", ["x", f"w{i}"], [f"y{i}"], name=f"product{i}") for i in range(3)]
+    graph = helper.make_graph(
+        nodes,
+        "three_products",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [2, 5, 32])],
+        [helper.make_tensor_value_info(f"y{i}", TensorProto.FLOAT, None) for i in range(3)],
+        [numpy_helper.from_array(w, f"w{i}") for i, w in enumerate(ws)],
+    )
+    model = quantize_per_token(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), excluded=[])
+    ops = [n.op_type for n in model.graph.node]
+    assert ops.count("QuantizeLinear") == 1 and ops.count("MatMulIntegerToFloat") == 3
+    together = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})
+    for w, y in zip(ws, together):
+        alone = _run(quantize_per_token(_matmul_model(w, [2, 5, 32], 18), excluded=[]), x)
+        assert y.shape == (2, 5, w.shape[1])
+        np.testing.assert_array_equal(y, alone)
+
+
+def test_a_dynamic_activation_shape_is_refused():
+    with pytest.raises(ExportError, match="int8-tokens needs static activation shapes; 'x' has shape"):
+        quantize_per_token(_matmul_model(np.eye(8, dtype=np.float32), ["batch", 8], 18), excluded=[])
 
 
 def test_int8_tokens_bundle(tiny_bundle, tmp_path):

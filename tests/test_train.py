@@ -10,7 +10,7 @@ import torch
 
 from export.checkpoint import load_checkpoint, random_checkpoint
 from export.clustering import cluster_dataset
-from export.train import TrainConfig, load_training_data, make_batch, prefix_offsets, sample_delays, train, training_step
+from export.train import TrainConfig, commitment_offsets, load_training_data, make_batch, sample_delays, train, training_step
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.joints import CAMERA_NAMES
 from kinrt_edge.core.manifest import read_manifest
@@ -221,24 +221,42 @@ def test_rtc_delays_are_drawn_as_asked_and_an_unknown_way_is_refused(dataset, tm
     assert not (tmp_path / "x.pt").exists()
 
 
-def test_a_prefix_offset_moves_the_committed_actions_only(dataset, tmp_path):
+def test_commitment_offsets_move_the_commitments_and_fade_back_after_them():
+    delay, shape = torch.tensor([0, 3, 8, 5]), (4, 10, 3)
+    plain = commitment_offsets(delay, shape, 0.1, 0, torch.Generator().manual_seed(1))
+    faded = commitment_offsets(delay, shape, 0.1, 4, torch.Generator().manual_seed(1))
+    assert plain[0].abs().max() == 0 and faded[0].abs().max() == 0  # nothing committed, nothing moves
+    for b, d in enumerate(delay.tolist()[1:], start=1):
+        assert plain[b, :d].abs().min() > 0 and plain[b, d:].abs().max() == 0  # the free actions' target stays
+        torch.testing.assert_close(faded[b, :d], plain[b, :d])
+        # after the commitments the target fades from the last one's displacement: 4/5, 3/5, ... 0 over 4 actions
+        fade = faded[b, d:] / plain[b, d - 1]
+        expected = torch.tensor([4, 3, 2, 1, 0, 0, 0][: 10 - d], dtype=torch.float32)[:, None].expand_as(fade) / 5
+        torch.testing.assert_close(fade, expected)
+    # an offset and a drift per sample and joint: constant in time but for the drift, std about 0.1 at the start
+    many = commitment_offsets(torch.full((4000,), 10), (4000, 10, 3), 0.1, 0, torch.Generator().manual_seed(2))
+    assert abs(float(many[:, 0].std()) - 0.1) < 0.005 and float((many[:, 1:] - many[:, :-1]).std(dim=1).max()) < 1e-6
+
+
+def test_the_training_loss_sees_the_perturbed_commitments_and_their_recovery(dataset, tmp_path):
     model = random_checkpoint("tiny", seed=0, rtc_max_delay=8).model.train()
     data = load_training_data(dataset, dataset / "labels.npz", model.cfg, model.cfg.horizon)
     obs, actions = make_batch(data, np.arange(4))
-    gen = torch.Generator().manual_seed(1)
-    noise, t = torch.randn(actions.shape, generator=gen), torch.full((4,), 0.7)
-    offset = prefix_offsets(actions.shape, 0.1, gen)
-    loss = lambda d, o: model.loss(obs, actions, noise, t, delay=d, prefix_offset=o)[0].item()  # noqa: E731
-    nothing_committed = torch.zeros(4, dtype=torch.long)
-    assert loss(nothing_committed, offset) == loss(nothing_committed, None)  # only committed actions move
-    committed = torch.tensor([2, 3, 8, 5])
-    assert loss(committed, torch.zeros_like(offset)) == loss(committed, None)
-    assert loss(committed, offset) != pytest.approx(loss(committed, None), abs=1e-6)  # the free actions see it
-    # an offset and a drift per sample and joint: constant in time but for the drift, std about 0.1 at the start
-    many = prefix_offsets((4000, 10, 3), 0.1, gen)
-    assert abs(float(many[:, 0].std()) - 0.1) < 0.005 and float((many[:, 1:] - many[:, :-1]).std(dim=1).max()) < 1e-6
-    with pytest.raises(KinRTError, match="--rtc-prefix-noise must be >= 0 and needs --rtc-max-delay"):
-        train(dataset, dataset / "labels.npz", tmp_path / "x.pt", TrainConfig(preset="tiny", steps=1, rtc_prefix_noise=0.1))
+    labels = torch.from_numpy(data.labels[:4])
+
+    def loss(**knobs):
+        tc = TrainConfig(router_noise_std=0.0, rtc_max_delay=8, rtc_delays="uniform", **knobs)
+        return training_step(model, obs, actions, labels, tc, torch.Generator().manual_seed(3))[1].item()
+
+    clean, noisy, recovering = loss(), loss(rtc_prefix_noise=0.1), loss(rtc_prefix_noise=0.1, rtc_noise_recovery=5)
+    assert len({clean, noisy, recovering}) == 3
+    for knobs, message in [
+        (dict(rtc_prefix_noise=0.1), "--rtc-prefix-noise must be >= 0 and needs --rtc-max-delay"),
+        (dict(rtc_max_delay=8, rtc_noise_recovery=5), "--rtc-noise-recovery must be >= 0 and needs --rtc-prefix-noise"),
+    ]:
+        with pytest.raises(KinRTError, match=message):
+            train(dataset, dataset / "labels.npz", tmp_path / "x.pt", TrainConfig(preset="tiny", steps=1, **knobs))
+    assert not (tmp_path / "x.pt").exists()
 
 
 def test_rtc_training_scores_the_velocity_that_inference_integrates(dataset):

@@ -10,9 +10,7 @@ from kinrt_edge.bench.observations import Observation
 from kinrt_edge.core.transforms import NormStats
 
 
-def compare(
-    policy, reference, outputs: list, ref_outputs: list, observations: Callable[[int], Observation], action_stats: NormStats
-) -> dict:
+def compare(policy, outputs: list, ref_outputs: list, observations: Callable[[int], Observation], action_stats: NormStats) -> dict:
     """Max abs error of normalized actions and in % of the action range (q99 - q01); router agreement.
 
     `outputs[i]` / `ref_outputs[i]` are both backends' chunks for observation i. Errors are taken
@@ -43,11 +41,11 @@ def compare(
     }
 
 
+def outputs_of(policy, count: int, observations: Callable[[int], Observation]) -> list:
+    """The policy's chunks on observations 0..count-1, each with its own seeded noise."""
+    return [policy.infer(o.images, o.prompt, o.state, seed=o.seed) for o in map(observations, range(count))]
+
+
 def run_and_compare(policy, reference, count: int, observations: Callable[[int], Observation], action_stats: NormStats) -> dict:
     """Both policies on observations 0..count-1, then `compare`."""
-    outs, refs = [], []
-    for i in range(count):
-        o = observations(i)
-        outs.append(policy.infer(o.images, o.prompt, o.state, seed=o.seed))
-        refs.append(reference.infer(o.images, o.prompt, o.state, seed=o.seed))
-    return compare(policy, reference, outs, refs, observations, action_stats)
+    return compare(policy, outputs_of(policy, count, observations), outputs_of(reference, count, observations), observations, action_stats)

@@ -366,7 +366,7 @@ def measure_fidelity(policies: dict, outputs: dict, obs, timed: int, total: int,
     for name, policy in policies.items():
         ref = next((r for r in REFERENCES[name] if r in policies), None)
         if ref is not None:
-            result[name] = {"reference": ref, **fidelity.compare(policy, policies[ref], outputs[name], outputs[ref], obs, action_stats)}
+            result[name] = {"reference": ref, **fidelity.compare(policy, outputs[name], outputs[ref], obs, action_stats)}
     return result
 
 

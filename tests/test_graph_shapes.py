@@ -1,0 +1,24 @@
+"""value_shapes: onnx's shape inference without serializing the weights (a full-size prefix is over protobuf's 2 GB)."""
+
+from __future__ import annotations
+
+import onnx
+from onnx import shape_inference
+
+from export.graph_shapes import value_shapes
+
+
+def test_the_shapes_are_those_onnx_infers(tiny_bundle):
+    for name in ("prefix.onnx", "expert_0.onnx"):
+        model = onnx.load(str(tiny_bundle / name))
+        weights = {t.name for t in model.graph.initializer}
+        inferred = shape_inference.infer_shapes(model)
+        expected = {
+            v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
+            for v in [*inferred.graph.input, *inferred.graph.value_info]
+            if v.name not in weights
+        }
+        found = value_shapes(model)
+        assert len(expected) > 100 and {k: found.get(k) for k in expected} == expected, name
+        assert all(found[t.name] == list(t.dims) for t in model.graph.initializer if t.name in found)
+        assert len(model.graph.initializer) == len(weights)  # the model itself is left as it was
