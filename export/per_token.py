@@ -46,7 +46,6 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
     inits = {t.name: t for t in g.initializer}
     shared = {
         "levels": np.array(LEVELS, np.float32),
-        "zero_point_f": np.array(ZERO_POINT, np.float32),
         "zero_point": np.array(ZERO_POINT, np.uint8),
         "axes": np.array([-1], np.int64),
         "one": np.array(1.0, np.float32),
@@ -70,8 +69,8 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
         g.initializer.append(numpy_helper.from_array(value, name))
         return name
 
-    def quantize_rows(x: str) -> tuple[list[onnx.NodeProto], str, str, int]:
-        """Nodes that quantize x per row: (nodes, x as uint8 (rows, K), row scales (rows, 1), rows)."""
+    def quantize_rows(x: str) -> tuple[list[onnx.NodeProto], str, str]:
+        """Nodes that quantize x per row: (nodes, x as uint8 (rows, K), row scales (rows, 1))."""
         shape = shapes.get(x)
         if not shape or 0 in shape:
             raise ExportError(f"int8-tokens needs static activation shapes; {x!r} has shape {shape}: export with fixed input sizes")
@@ -96,7 +95,7 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
                 axis=0,
             ),
         ]
-        return nodes, f"{p}.u8", f"{p}.scale", rows
+        return nodes, f"{p}.u8", f"{p}.scale"
 
     quantized: dict[str, tuple[str, str]] = {}
     rows_of: dict[str, tuple[str, str]] = {}
@@ -113,7 +112,7 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
         w_u8, w_scale = quantized[w]
         x, y = node.input[0], node.output[0]
         if x not in rows_of:
-            quantize, u8, scale, _ = quantize_rows(x)
+            quantize, u8, scale = quantize_rows(x)
             nodes += quantize
             rows_of[x] = (u8, scale)
         u8, scale = rows_of[x]

@@ -68,8 +68,8 @@ class TrainConfig:
     # choice); mixed, d = 0 in half the samples and uniform over 1..D in the rest. Uniform supervises action i of a chunk in only (i + 1) / (D + 1) of the samples (the first action in 1
     # of 21 at D = 20), while at a small run-time delay those first free actions are the ones executed next.
     rtc_delays: str = "uniform"
-    # std (normalized action units) of an offset and a drift per sample and joint added to the committed actions, not
-    # to the free actions' target: at run time the commitments come from the previous chunk, planned from an older
+    # std (normalized action units) of an offset and a drift per sample and joint added to the committed actions (the
+    # free actions' target stays the demonstration's unless rtc_noise_recovery): at run time the commitments come from the previous chunk, planned from an older
     # observation, so a model that only ever saw the demonstrator's own next actions there may trust them too much
     rtc_prefix_noise: float = 0.0
     # with rtc_prefix_noise: over how many free actions the target fades from the displaced last commitment back to the
