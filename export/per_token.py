@@ -24,7 +24,7 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
-from export.graph_shapes import value_shapes
+from export.large_graphs import drop_unused_initializers, value_shapes
 from kinrt_edge.core.errors import ExportError
 
 LEVELS = 127  # symmetric int8: -127..127 on both sides
@@ -133,8 +133,5 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
             nodes.append(helper.make_node("Reshape", [product, constant(np.array(shape, np.int64), f"{p}.shape")], [y]))
     del g.node[:]
     g.node.extend(nodes)
-    used = {i for n in g.node for i in n.input}
-    keep = [t for t in g.initializer if t.name in used]  # the fp32 weights now quantized
-    del g.initializer[:]
-    g.initializer.extend(keep)
+    drop_unused_initializers(g, {i for n in g.node for i in n.input})  # the fp32 weights now quantized
     return model

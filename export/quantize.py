@@ -40,7 +40,7 @@ import onnxruntime
 from onnx import helper, numpy_helper
 
 from export import bundle_writer, tokenizer_file
-from export.graph_shapes import value_shapes
+from export.large_graphs import drop_unused_initializers, value_shapes
 from export.merged_experts import add_merged_experts
 from export.per_token import quantize_per_token
 from kinrt_edge.bench import fidelity
@@ -143,10 +143,7 @@ def _drop_dead(g) -> None:
             break
         for n in dead:
             g.node.remove(n)
-    used = {i for n in g.node for i in n.input} | outputs
-    keep = [t for t in g.initializer if t.name in used]
-    del g.initializer[:]
-    g.initializer.extend(keep)
+    drop_unused_initializers(g, {i for n in g.node for i in n.input} | outputs)
 
 
 def keep_fp32(model: onnx.ModelProto, action_dim: int) -> list[str]:

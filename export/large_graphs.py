@@ -1,4 +1,9 @@
-"""Static shapes of a graph's values, for graphs of any size."""
+"""Helpers for graphs too large to serialize or copy whole (a full-size prefix graph is 11.7 GB of weights).
+
+Protobuf caps a serialized message at 2 GB, and a repeated field's `extend` copies every message into it: keeping
+the used initializers by `del g.initializer[:]; g.initializer.extend(kept)` holds the weights twice (a full-size
+quantization was killed at 24.3 GB by that).
+"""
 
 from __future__ import annotations
 
@@ -29,3 +34,10 @@ def value_shapes(model: onnx.ModelProto) -> dict[str, list[int]]:
     light = helper.make_model(graph, opset_imports=model.opset_import, ir_version=model.ir_version)
     inferred = shape_inference.infer_shapes(light)
     return {v.name: [d.dim_value for d in v.type.tensor_type.shape.dim] for v in [*inferred.graph.input, *inferred.graph.value_info]}
+
+
+def drop_unused_initializers(graph: onnx.GraphProto, used: set[str]) -> None:
+    """Delete, in place and without copying the rest, every initializer whose name is not in ``used``."""
+    for i in reversed(range(len(graph.initializer))):
+        if graph.initializer[i].name not in used:
+            del graph.initializer[i]
