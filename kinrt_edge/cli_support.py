@@ -142,3 +142,12 @@ def rtc_option():
 
 def synchronous_option():
     return typer.Option(False, "--synchronous", help="Hold still at each switch until the next chunk is there.")
+
+
+def crossfade_option():
+    return typer.Option(
+        0,
+        "--crossfade",
+        min=0,
+        help="Blend each new chunk into the running one over this many ticks after the switch (0: switch at once; not with --synchronous).",
+    )

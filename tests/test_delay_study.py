@@ -22,7 +22,7 @@ def test_a_small_study_reports_each_cell_and_plots(tiny_bundle, tmp_path):
     main(
         [
             "--plain", str(tiny_bundle), "--task", "pick_box", "--episodes", "1", "--delays", "0,3,8", "--chunks", "6",
-            "--max-steps", "40", "--jobs", "2", "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "d.json"),
+            "--max-steps", "40", "--jobs", "2", "--crossfade", "2", "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "d.json"),
             "--plot", str(tmp_path / "d.png"),
         ]
     )  # fmt: skip
@@ -33,6 +33,8 @@ def test_a_small_study_reports_each_cell_and_plots(tiny_bundle, tmp_path):
     assert by[("async+inpaint", 3)]["committed_chunks"] > 0  # the tiny bundle's graphs inpaint
     assert by[("async", 3)]["committed_chunks"] == by[("synchronous", 3)]["committed_chunks"] == 0
     assert all(r["episodes"] == 1 and 0.0 <= r["average_success"] <= 1.0 for r in report["cells"])
+    assert {r["cell"]["method"]: r["crossfade_steps"] for r in report["cells"]} == {"synchronous": 0, "async": 2, "async+inpaint": 2}
+    assert all(r["max_jump_policy"] > 0 for r in report["cells"])
     assert (tmp_path / "d.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

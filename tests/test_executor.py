@@ -152,6 +152,50 @@ def test_a_synchronous_robot_holds_still_for_the_imposed_delay(demonstration, si
     assert set(stats.leads) == {0}  # observed at the switch: nothing runs during the delay
 
 
+class DisagreeingChunks(ReplayChunks):
+    """The expert's chunks, each shifted on one joint by an offset that alternates in sign: consecutive chunks
+    disagree by 2 x ``offset`` at every tick they share, as two samples of a policy may."""
+
+    def __init__(self, states, targets, offset=0.01):
+        super().__init__(states, targets, exact=False)
+        self.offset, self.chunks = offset, []
+
+    def infer(self, images, prompt, state, seed=None, committed=None):
+        out = super().infer(images, prompt, state, seed)
+        out.actions[:, 0] += self.offset * (-1) ** len(self.chunks)
+        self.chunks.append(out.actions.copy())
+        return out
+
+
+@pytest.mark.parametrize("lead", [0, 3])
+def test_a_crossfade_spreads_the_switch_over_k_ticks(demonstration, sim, lead):
+    """With crossfade_steps K, the K targets after a switch blend the running chunk into the new one linearly;
+    then the new chunk runs as it is. Without it, the whole disagreement lands in one tick."""
+    states, targets = demonstration
+    actions, k = 10, 4
+    policy = DisagreeingChunks(states, targets)
+    stats, sent = run(sim, policy, 30, actions=actions, lead=lead, crossfade_steps=k)
+    assert stats.interventions == {}  # what was asked is what was sent
+    old, new = policy.chunks[0], policy.chunks[1]
+    weight = (np.arange(1, k + 1) / (k + 1))[:, None]
+    blended = (1 - weight) * old[actions : actions + k] + weight * new[lead : lead + k]
+    np.testing.assert_allclose(sent[actions : actions + k], blended, atol=1e-12)
+    np.testing.assert_array_equal(sent[actions + k : 2 * actions], new[lead + k : lead + actions])
+    # the largest jump asked for at a switch is 4/5 of the 0.02 rad disagreement smaller than the policy's own
+    assert stats.boundary_policy[0] - stats.boundary_raw[0] == pytest.approx(0.016, abs=1e-3)
+    stats, _ = run(sim, DisagreeingChunks(states, targets), 30, actions=actions, lead=lead)
+    assert stats.boundary_raw[0] == stats.boundary_policy[0]
+
+
+def test_a_synchronous_robot_does_not_crossfade(demonstration, sim):
+    states, targets = demonstration
+    policy = DisagreeingChunks(states, targets)
+    stats, _ = run(sim, policy, 30, actions=10, lead=2, synchronous=True, crossfade_steps=4)
+    assert stats.boundary_raw[0] == stats.boundary_policy[0]
+    with pytest.raises(ValueError, match="crossfade_steps"):
+        ChunkExecutor(policy, sim, SafetyLayer(20.0), control_hz=20.0, crossfade_steps=-1)
+
+
 def test_in_real_time_the_delay_follows_the_measured_latency(demonstration, sim):
     states, targets = demonstration
     policy = ReplayChunks(states, targets, delay_s=0.2, exact=False, max_delay=49)  # 4 ticks at 20 Hz

@@ -40,6 +40,8 @@ def test_a_short_episode_writes_its_summary_and_video(tiny_bundle, tmp_path):
         "30",
         "--actions-per-chunk",
         "10",
+        "--crossfade",
+        "3",
         "--threads",
         "1",
         "--record",
@@ -63,6 +65,7 @@ def test_a_short_episode_writes_its_summary_and_video(tiny_bundle, tmp_path):
             assert summary["latency_ms"][stage]["p95"] >= summary["latency_ms"][stage]["p50"] > 0
         jump = summary["boundary_jump"]
         assert jump["sent_joint"] in JOINT_NAMES and 0 < jump["sent_max"] <= 0.2 + 1e-9  # v_max * dt at most
+        assert jump["policy_joint"] in JOINT_NAMES and jump["policy_max"] > 0  # the policy's own, before the crossfade
         assert summary["control_period"]["paced"] is False
         assert summary["sim_warnings"] == {}
     run_summary = json.loads((tmp_path / "runs" / "summary.json").read_text())
@@ -114,6 +117,7 @@ def test_a_rate_the_bundle_was_not_trained_for_is_refused(tiny_bundle, tmp_path)
     [
         (["--task", "fold_laundry"], "unknown task", 2),  # a usage error, before anything loads
         (["--actions-per-chunk", "60"], "horizon", 1),
+        (["--crossfade", "-1"], "--crossfade", 2),
     ],
 )
 def test_bad_options_get_one_clear_error(tiny_bundle, tmp_path, args, message, code):

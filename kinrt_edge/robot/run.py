@@ -54,6 +54,7 @@ class RobotRunOptions:
     lead_steps: int = 2  # the inference delay planned for, in ticks (sim: imposed; robot: the start of a measured estimate)
     rtc: bool | None = None  # commit the actions run during the delay (None: if the model was trained for it)
     synchronous: bool = False  # hold still at each switch until the next chunk is there
+    crossfade_steps: int = 0  # blend the new chunk into the running one over this many ticks after each switch (0: at once)
     threads: int | None = None
     motors: Path | None = None  # motor table (default: the shipped one)
     can_interface: str = "socketcan"
@@ -230,6 +231,7 @@ def _run_episodes(policy, robot, safety, bundle_dir, prompt, table, control_hz, 
             lead_steps=options.lead_steps,
             rtc=options.rtc,
             synchronous=options.synchronous,
+            crossfade_steps=options.crossfade_steps,
             realtime=True,
         ) as executor:
             for episode in range(options.episodes):

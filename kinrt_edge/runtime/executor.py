@@ -29,6 +29,14 @@ capped by the model's maximum delay. ``synchronous``: the robot instead holds
 still at the switch until the next chunk is there (L ticks in the sim) and
 runs it from its first action.
 
+**Crossfade** (``crossfade_steps`` K > 0): the new chunk's first K actions after
+the switch are blended with the current chunk's actions for the same ticks,
+the new one's weight rising linearly (1/(K+1) ... K/(K+1)), so a chunk that
+disagrees with the one before it takes over over K ticks instead of at once
+(ACT's temporal ensembling, over one overlap). It applies after any
+commitment, before the safety check, and never when synchronous (the robot
+has stopped, so there is no running plan to blend from).
+
 If the policy is late (``realtime``, inference longer than L ticks), the
 robot goes on with the current chunk's remaining actions (H > A + L leaves
 some); the new chunk is then re-checked from the actual last command and
@@ -160,7 +168,8 @@ class EpisodeStats:
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
     send_times: list[float] = field(default_factory=list)
     accelerations: list[float] = field(default_factory=list)  # per tick: the largest |second difference| of the targets sent
-    boundary_raw: tuple[float, str] = (0.0, "")  # largest policy-requested jump at a chunk boundary, joint
+    boundary_policy: tuple[float, str] = (0.0, "")  # largest jump at a chunk boundary in the policy's own actions, joint
+    boundary_raw: tuple[float, str] = (0.0, "")  # the same in what the executor asked the safety layer for (after any crossfade)
     boundary_sent: tuple[float, str] = (0.0, "")  # the same after the safety layer
 
     def add_timing(self, stage: str, ms: float) -> None:
@@ -192,6 +201,8 @@ class EpisodeStats:
             "boundary_jump": {
                 "requested_max": self.boundary_raw[0],
                 "requested_joint": self.boundary_raw[1],
+                "policy_max": self.boundary_policy[0],
+                "policy_joint": self.boundary_policy[1],
                 "sent_max": self.boundary_sent[0],
                 "sent_joint": self.boundary_sent[1],
             },
@@ -206,13 +217,24 @@ class EpisodeStats:
 
 @dataclass
 class _Plan:
-    """A chunk in flight or in use: the policy's raw actions and the safe ones from ``offset`` on."""
+    """A chunk in flight or in use: the actions asked for and the safe ones from ``offset`` on."""
 
-    raw: np.ndarray  # (H, 14) as the policy returned it
+    raw: np.ndarray  # (H, 14) what the safety layer was asked for: the policy's actions, crossfaded if asked
     offset: int  # raw index of safe[0]
     safe: SafetyResult
     expert: int
     timings_ms: dict[str, float]  # policy stages + "infer" (wall) + "safety"
+    policy_raw: np.ndarray  # (H, 14) as the policy returned it
+
+
+def crossfade(actions: np.ndarray, start: int, running: np.ndarray) -> np.ndarray:
+    """``actions`` with rows start .. start+K-1 blended with ``running`` (K, D), the plan they replace for the same
+    ticks: the new actions' weight rises 1/(K+1) ... K/(K+1), so the switch spreads over K ticks."""
+    k = min(len(running), len(actions) - start)
+    weight = (np.arange(1, k + 1, dtype=np.float64) / (len(running) + 1))[:, None]
+    out = actions.copy()
+    out[start : start + k] = (1.0 - weight) * running[:k] + weight * actions[start : start + k]
+    return out
 
 
 class ChunkExecutor:
@@ -244,6 +266,7 @@ class ChunkExecutor:
         rtc: bool | None = None,
         synchronous: bool = False,
         adapt_lead: bool | None = None,
+        crossfade_steps: int = 0,
     ):
         check_policy_fits(policy.manifest, robot, control_hz, actions_per_chunk, lead_steps)
         if abs(safety.dt * control_hz - 1.0) > 1e-9:
@@ -261,6 +284,9 @@ class ChunkExecutor:
             rtc = (getattr(policy.manifest, "rtc", None) or {}).get("method") == "prefix_conditioning"
         self.max_delay = int(getattr(policy, "max_delay", 0)) if rtc else 0  # 0: nothing committed
         self.synchronous = synchronous
+        if crossfade_steps < 0:
+            raise ValueError(f"crossfade_steps must be >= 0 (0: switch at once), got {crossfade_steps}")
+        self.crossfade_steps = 0 if synchronous else int(crossfade_steps)
         self.adapt_lead = realtime and not synchronous if adapt_lead is None else adapt_lead
         self._latencies_ms: list[float] = []
         self._cameras = tuple(policy.manifest.camera_names)
@@ -269,17 +295,19 @@ class ChunkExecutor:
         sys.setswitchinterval(0.001)
 
     # ------------------------------------------------------------------ worker side
-    def _plan(self, images, state, prompt: str, seed: int | None, skip: int, start, start_velocity, committed=None) -> _Plan:
-        """Policy then safety, for a chunk that will follow the command ``start`` (runs in the worker)."""
+    def _plan(self, images, state, prompt: str, seed: int | None, skip: int, start, start_velocity, committed=None, running=None) -> _Plan:
+        """Policy then safety, for a chunk that will follow the command ``start`` (runs in the worker); ``running``:
+        the current chunk's targets for the ticks after the switch, crossfaded into the new chunk's first ones."""
         t0 = time.perf_counter()
         extra = {} if committed is None else {"committed": committed}
         out = self.policy.infer(images, prompt, state, seed=seed, **extra)
         timings = {stage: float(ms) for stage, ms in out.timings_ms.items()}
         timings["infer"] = (time.perf_counter() - t0) * 1e3
-        raw = np.asarray(out.actions, dtype=np.float64)
+        policy_raw = np.asarray(out.actions, dtype=np.float64)
+        raw = policy_raw if running is None else crossfade(policy_raw, skip, running)
         safe = self.safety.check(raw[skip:], start, start_velocity)
         timings["safety"] = safe.elapsed_ms
-        return _Plan(raw, skip, safe, int(out.expert), timings)
+        return _Plan(raw, skip, safe, int(out.expert), timings, policy_raw)
 
     # ------------------------------------------------------------------ control side
     def _observe(self, stats: EpisodeStats):
@@ -402,7 +430,7 @@ class ChunkExecutor:
         speed into it; with real-time chunking, the targets until then are committed to the policy."""
         images, state = self._observe(stats)
         ahead = switch_at - index  # ticks still to run on this chunk before the switch
-        committed = None
+        committed = running = None
         if ahead > 0:
             targets = plan.safe.targets
             boundary = targets[switch_at - 1]
@@ -412,8 +440,11 @@ class ChunkExecutor:
                 stats.committed_chunks += 1
         else:
             ahead, boundary, speed = 0, last_sent, (0.0 if self.synchronous else 1.0) * last_step / self.dt
+        after = max(index, switch_at)  # the current chunk's target for the new chunk's first tick
+        if self.crossfade_steps and after < len(plan.safe.targets):
+            running = plan.safe.targets[after : after + self.crossfade_steps]
         stats.leads.append(ahead)
-        future = self._pool.submit(self._plan, images, state, prompt, seed, ahead, boundary, speed, committed)
+        future = self._pool.submit(self._plan, images, state, prompt, seed, ahead, boundary, speed, committed, running)
         return future, tick, ahead
 
     def _rejoin(self, plan: _Plan, offset: int, last_sent: np.ndarray, last_step: np.ndarray) -> _Plan | None:
@@ -422,7 +453,7 @@ class ChunkExecutor:
             return None
         safe = self.safety.check(plan.raw[offset:], last_sent, last_step / self.dt)
         timings = dict(plan.timings_ms, safety=plan.timings_ms["safety"] + safe.elapsed_ms)
-        return _Plan(plan.raw, offset, safe, plan.expert, timings)
+        return _Plan(plan.raw, offset, safe, plan.expert, timings, plan.policy_raw)
 
     def _start_chunk(self, plan: _Plan, last_sent: np.ndarray, stats: EpisodeStats) -> None:
         self._next_lead(plan)
@@ -432,9 +463,12 @@ class ChunkExecutor:
             stats.add_timing(stage, ms)
         stats.rejected_chunks += int(plan.safe.rejected)
         stats.interventions.update(plan.safe.counts())
+        policy = np.abs(plan.policy_raw[plan.offset] - last_sent)
         requested = np.abs(plan.raw[plan.offset] - last_sent)
         sent = np.abs(plan.safe.targets[0] - last_sent)
         names = self.robot.joint_names
+        if np.isfinite(policy).all() and policy.max() > stats.boundary_policy[0]:
+            stats.boundary_policy = (float(policy.max()), names[int(policy.argmax())])
         if np.isfinite(requested).all() and requested.max() > stats.boundary_raw[0]:
             stats.boundary_raw = (float(requested.max()), names[int(requested.argmax())])
         if sent.max() > stats.boundary_sent[0]:

@@ -12,8 +12,9 @@ studied on a fast one and the figures do not depend on the machine. The methods:
   async+inpaint    the same, the d committed actions inpainted into the chunk by the graph (--plain bundle)
   async+rtc        the same, with a model trained with training-time RTC (--rtc bundle)
 
-A cell needs S > d (S actions run per chunk) and S + d <= horizon. Per cell: success per task and on
-average, the largest joint jump at a switch (sent and as the policy asked), the mean over episodes of each
+``--crossfade K``: every method but synchronous blends each new chunk into the running one over K ticks after
+the switch (the executor's ``crossfade_steps``). A cell needs S > d (S actions run per chunk) and S + d <= horizon. Per cell: success per task and on
+average, the largest joint jump at a switch (sent, as asked of the safety layer, and in the policy's own actions), the mean over episodes of each
 episode's p99 per-step acceleration (second difference of the targets sent), and safety interventions per
 episode. ``--data``: the demonstrations' largest per-step joint change, the reference for the jumps.
 """
@@ -49,13 +50,21 @@ def cells(methods, delays, chunks, horizon: int) -> list[Cell]:
 
 
 def run_cell(
-    cell: Cell, bundle: Path, tasks: tuple[str, ...], episodes: int, seed: int, out_dir: Path, max_steps: int | None = None
+    cell: Cell,
+    bundle: Path,
+    tasks: tuple[str, ...],
+    episodes: int,
+    seed: int,
+    out_dir: Path,
+    max_steps: int | None = None,
+    crossfade_steps: int = 0,
 ) -> dict:
     """One cell's episodes (in a worker process: one ONNX Runtime thread) -> its figures."""
     from rich.console import Console
 
     from kinrt_edge.sim.run import SimRunOptions, run_sim
 
+    crossfade_steps = 0 if cell.method == "synchronous" else crossfade_steps  # a robot that stopped has nothing to blend from
     options = SimRunOptions(
         tasks=tasks,
         episodes=episodes,
@@ -65,12 +74,13 @@ def run_cell(
         lead_steps=cell.delay,
         rtc=cell.method in ("async+inpaint", "async+rtc"),
         synchronous=cell.method == "synchronous",
+        crossfade_steps=crossfade_steps,
         realtime=False,
         threads=1,
         out_dir=out_dir / cell.name,
     )
     summaries = run_sim(bundle, options, Console(quiet=True))
-    return {"cell": cell.__dict__, "bundle": str(bundle), **figures(summaries)}
+    return {"cell": cell.__dict__, "bundle": str(bundle), "crossfade_steps": crossfade_steps, **figures(summaries)}
 
 
 def figures(summaries: list[dict]) -> dict:
@@ -85,6 +95,7 @@ def figures(summaries: list[dict]) -> dict:
         "average_success": float(np.mean(list(rates.values()))) if rates else 0.0,
         "max_jump_sent": max(s["boundary_jump"]["sent_max"] for s in summaries),
         "max_jump_requested": max(s["boundary_jump"]["requested_max"] for s in summaries),
+        "max_jump_policy": max(s["boundary_jump"]["policy_max"] for s in summaries),
         "acceleration_p99": float(np.mean(p99)) if p99 else None,
         "interventions_per_episode": float(np.mean([sum(s["interventions"].values()) for s in summaries])),
         "committed_chunks": int(sum(s["committed_chunks"] for s in summaries)),
@@ -148,6 +159,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--plot", type=Path)
     parser.add_argument("--data", type=Path, help="demonstrations: their largest per-step change, beside the jumps")
     parser.add_argument("--max-steps", type=int, help="control ticks per episode (default: each task's budget)")
+    parser.add_argument("--crossfade", type=int, default=0, help="blend each new chunk in over K ticks (not synchronous)")
     args = parser.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m != "async+rtc" or args.rtc is not None]
     unknown = sorted(set(methods) - set(METHODS))
@@ -167,7 +179,15 @@ def main(argv: list[str] | None = None) -> None:
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [
             pool.submit(
-                run_cell, c, args.rtc if c.method == "async+rtc" else args.plain, tasks, args.episodes, args.seed, args.out, args.max_steps
+                run_cell,
+                c,
+                args.rtc if c.method == "async+rtc" else args.plain,
+                tasks,
+                args.episodes,
+                args.seed,
+                args.out,
+                args.max_steps,
+                args.crossfade,
             )
             for c in todo
         ]
@@ -176,7 +196,13 @@ def main(argv: list[str] | None = None) -> None:
             results.append(future.result())
             r = results[-1]
             console.print(f"{r['cell']} {100 * r['average_success']:.1f} % max jump {r['max_jump_sent']:.3f}")
-    report = {"seed": args.seed, "episodes_per_task": args.episodes, "tasks": list(tasks), "cells": results}
+    report = {
+        "seed": args.seed,
+        "episodes_per_task": args.episodes,
+        "tasks": list(tasks),
+        "crossfade_steps": args.crossfade,
+        "cells": results,
+    }
     if args.data is not None:
         report["demonstration_max_step"] = demonstration_step(args.data)
     table = Table(title=f"success against delay ({args.episodes} episodes per task, seeds {args.seed}..)")

@@ -40,6 +40,7 @@ class SimRunOptions:
     lead_steps: int = 2  # the inference delay planned for, in ticks (sim: imposed; robot: the start of a measured estimate)
     rtc: bool | None = None  # commit the actions run during the delay (None: if the model was trained for it)
     synchronous: bool = False  # hold still at each switch until the next chunk is there
+    crossfade_steps: int = 0  # blend the new chunk into the running one over this many ticks after each switch (0: at once)
     realtime: bool = True
     threads: int | None = None
     record: Path | None = None
@@ -131,6 +132,7 @@ def _run_task(
         lead_steps=options.lead_steps,
         rtc=options.rtc,
         synchronous=options.synchronous,
+        crossfade_steps=options.crossfade_steps,
         realtime=options.realtime,
     ) as executor:
         for episode in range(options.episodes):
