@@ -102,7 +102,14 @@ def evaluate(
         if data_dir is not None and labels_path is not None:
             entry["router"] = router_accuracy(Path(bundle), data_dir, labels_path)
         results[name] = entry
-    report = {"episodes_per_task": options.episodes, "seed": options.seed, "tasks": list(options.tasks), "bundles": results}
+    executor = {k: getattr(options, k) for k in ("actions_per_chunk", "lead_steps", "rtc", "synchronous", "crossfade_steps")}
+    report = {
+        "episodes_per_task": options.episodes,
+        "seed": options.seed,
+        "tasks": list(options.tasks),
+        "executor": executor,  # how chunks were switched: the same for every bundle
+        "bundles": results,
+    }
     _print(report, console)
     return report
 
