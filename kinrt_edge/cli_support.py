@@ -24,6 +24,7 @@ from kinrt_edge.core.tasks import resolve_tasks
 from kinrt_edge.core.text import shorten
 from kinrt_edge.core.transforms import StateMode
 from kinrt_edge.data.archetypes import SOURCES
+from kinrt_edge.runtime.executor import CROSSFADE_STEPS
 
 console = Console(stderr=True, soft_wrap=True)  # one error = one line, never wrapped
 
@@ -146,8 +147,9 @@ def synchronous_option():
 
 def crossfade_option():
     return typer.Option(
-        0,
+        CROSSFADE_STEPS,
         "--crossfade",
         min=0,
-        help="Blend each new chunk into the running one over this many ticks after the switch (0: switch at once; not with --synchronous).",
+        help="Blend each new chunk into the running one over this many ticks after the switch, at most the actions "
+        "per chunk (0: switch at once; not with --synchronous).",
     )

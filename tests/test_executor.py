@@ -187,6 +187,16 @@ def test_a_crossfade_spreads_the_switch_over_k_ticks(demonstration, sim, lead):
     assert stats.boundary_raw[0] == stats.boundary_policy[0]
 
 
+def test_chunks_that_agree_are_not_changed_by_a_crossfade_even_when_late(demonstration, sim):
+    """Blending a chunk with one that agrees with it is the identity, also when the policy is late and the chunk is
+    joined further in (the blend is aligned by tick, not by index)."""
+    states, targets = demonstration
+    policy = ReplayChunks(states, targets, delay_s=0.25, exact=False)  # 5 ticks at 20 Hz, lead 2
+    stats, sent = run(sim, policy, 45, realtime=True, adapt_lead=False, crossfade_steps=6)
+    assert stats.late_switches >= 1
+    np.testing.assert_allclose(sent, targets[: len(sent)], atol=1e-9)
+
+
 def test_a_synchronous_robot_does_not_crossfade(demonstration, sim):
     states, targets = demonstration
     policy = DisagreeingChunks(states, targets)

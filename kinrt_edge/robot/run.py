@@ -34,7 +34,7 @@ from kinrt_edge.robot.calibration_store import resolve_calibration, robot_table_
 from kinrt_edge.robot.can_robot import CanRobot
 from kinrt_edge.robot.motor_limits import load_motor_table
 from kinrt_edge.runtime.bundle import resolve_bundle
-from kinrt_edge.runtime.executor import ChunkExecutor
+from kinrt_edge.runtime.executor import CROSSFADE_STEPS, ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.runtime.remote_policy import RemotePolicy
 from kinrt_edge.safety import SafetyLayer
@@ -54,7 +54,7 @@ class RobotRunOptions:
     lead_steps: int = 2  # the inference delay planned for, in ticks (sim: imposed; robot: the start of a measured estimate)
     rtc: bool | None = None  # commit the actions run during the delay (None: if the model was trained for it)
     synchronous: bool = False  # hold still at each switch until the next chunk is there
-    crossfade_steps: int = 0  # blend the new chunk into the running one over this many ticks after each switch (0: at once)
+    crossfade_steps: int = CROSSFADE_STEPS  # blend each new chunk into the running one over this many ticks (0: at once)
     threads: int | None = None
     motors: Path | None = None  # motor table (default: the shipped one)
     can_interface: str = "socketcan"

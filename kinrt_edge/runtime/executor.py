@@ -29,13 +29,15 @@ capped by the model's maximum delay. ``synchronous``: the robot instead holds
 still at the switch until the next chunk is there (L ticks in the sim) and
 runs it from its first action.
 
-**Crossfade** (``crossfade_steps`` K > 0): the new chunk's first K actions after
-the switch are blended with the current chunk's actions for the same ticks,
-the new one's weight rising linearly (1/(K+1) ... K/(K+1)), so a chunk that
-disagrees with the one before it takes over over K ticks instead of at once
-(ACT's temporal ensembling, over one overlap). It applies after any
+**Crossfade** (``crossfade_steps`` K > 0, at most A): the new chunk's first K
+actions after the switch are blended with the current chunk's actions for the
+same ticks, the new one's weight rising linearly (1/(K+1) ... K/(K+1)), so a
+chunk that disagrees with the one before it takes over over K ticks instead of
+at once (ACT's temporal ensembling, over one overlap). It applies after any
 commitment, before the safety check, and never when synchronous (the robot
-has stopped, so there is no running plan to blend from).
+has stopped, so there is no running plan to blend from). The executor's
+default is 0; ``run`` and ``eval`` blend over 10 ticks (RESULTS.md,
+"Crossfading the switch").
 
 If the policy is late (``realtime``, inference longer than L ticks), the
 robot goes on with the current chunk's remaining actions (H > A + L leaves
@@ -63,6 +65,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from kinrt_edge.core.errors import ObservationError, RobotMismatchError
+
+CROSSFADE_STEPS = 10  # run's and eval's default: smoother switches, the same success (RESULTS.md, "Crossfading the switch")
 
 
 class Robot(Protocol):
@@ -286,7 +290,7 @@ class ChunkExecutor:
         self.synchronous = synchronous
         if crossfade_steps < 0:
             raise ValueError(f"crossfade_steps must be >= 0 (0: switch at once), got {crossfade_steps}")
-        self.crossfade_steps = 0 if synchronous else int(crossfade_steps)
+        self.crossfade_steps = 0 if synchronous else min(int(crossfade_steps), actions_per_chunk)  # done by the next switch
         self.adapt_lead = realtime and not synchronous if adapt_lead is None else adapt_lead
         self._latencies_ms: list[float] = []
         self._cameras = tuple(policy.manifest.camera_names)

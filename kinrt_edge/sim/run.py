@@ -21,7 +21,7 @@ from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.core.fsio import write_json
 from kinrt_edge.core.text import shorten
 from kinrt_edge.runtime.bundle import resolve_bundle
-from kinrt_edge.runtime.executor import ChunkExecutor
+from kinrt_edge.runtime.executor import CROSSFADE_STEPS, ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.safety import SafetyLayer
 from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim
@@ -40,7 +40,7 @@ class SimRunOptions:
     lead_steps: int = 2  # the inference delay planned for, in ticks (sim: imposed; robot: the start of a measured estimate)
     rtc: bool | None = None  # commit the actions run during the delay (None: if the model was trained for it)
     synchronous: bool = False  # hold still at each switch until the next chunk is there
-    crossfade_steps: int = 0  # blend the new chunk into the running one over this many ticks after each switch (0: at once)
+    crossfade_steps: int = CROSSFADE_STEPS  # blend each new chunk into the running one over this many ticks (0: at once)
     realtime: bool = True
     threads: int | None = None
     record: Path | None = None
