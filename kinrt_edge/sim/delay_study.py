@@ -13,10 +13,13 @@ studied on a fast one and the figures do not depend on the machine. The methods:
   async+rtc        the same, with a model trained with training-time RTC (--rtc bundle)
 
 ``--crossfade K``: every method but synchronous blends each new chunk into the running one over K ticks after
-the switch (the executor's ``crossfade_steps``). A cell needs S > d (S actions run per chunk) and S + d <= horizon. Per cell: success per task and on
-average, the largest joint jump at a switch (sent, as asked of the safety layer, and in the policy's own actions), the mean over episodes of each
-episode's p99 per-step acceleration (second difference of the targets sent), and safety interventions per
-episode. ``--data``: the demonstrations' largest per-step joint change, the reference for the jumps.
+the switch (the executor's ``crossfade_steps``; default 0 here, so earlier tables reproduce).
+
+A cell needs S > d (S actions run per chunk) and S + d <= horizon. Per cell: success per task and on
+average, the largest joint jump at a switch (sent, as asked of the safety layer, and in the policy's own
+actions), the mean over episodes of each episode's p99 per-step acceleration (second difference of the
+targets sent), and safety interventions per episode. ``--data``: the demonstrations' largest per-step joint
+change, the reference for the jumps.
 """
 
 from __future__ import annotations
