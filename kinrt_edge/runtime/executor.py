@@ -33,7 +33,7 @@ runs it from its first action.
 actions after the switch are blended with the current chunk's actions for the
 same ticks, the new one's weight rising linearly (1/(K+1) ... K/(K+1)), so a
 chunk that disagrees with the one before it takes over over K ticks instead of
-at once (ACT's temporal ensembling, over one overlap). It applies after any
+at once (a short form of ACT's temporal ensembling). It applies after any
 commitment, before the safety check, and never when synchronous (the robot
 has stopped, so there is no running plan to blend from). The executor's
 default is 0; ``run`` and ``eval`` blend over 10 ticks (RESULTS.md,
