@@ -105,13 +105,16 @@ def cluster(
     lerobot_state: str = typer.Option("observation.state", help=STATE_HELP),
     lerobot_action: str = typer.Option("action", help=ACTION_HELP),
     units: str = typer.Option("auto", help=UNITS_HELP),
+    force: bool = typer.Option(False, help="Replace an existing labels file at -o. Any other file or folder is refused."),
 ) -> None:
     """Kinematic archetype clustering of every frame's 50-step action chunk into router labels."""
     from export import clustering
+    from kinrt_edge.core.outputs import check_output
     from kinrt_edge.data.archetypes import save_labels
     from kinrt_edge.data.sources import open_dataset
 
     dataset = open_dataset(data, keys=lerobot_keys(lerobot_camera, lerobot_state, lerobot_action, units))
+    check_output(output, "a labels file", clustering.is_labels_file, force, command="kinrt-edge cluster")  # before the fit
     with console.status(f"clustering {len(dataset)} frames of {len(dataset.episodes)} episodes"):
         try:
             result, chunks = clustering.cluster_dataset(
@@ -147,6 +150,9 @@ def train_cmd(
     seed: int = typer.Option(0, help="Seed of the initialisation, the sampler and the flow-matching noise."),
     threads: Optional[int] = typer.Option(None, min=1, help="torch threads (default: all cores)."),
     resume: bool = typer.Option(False, help="Continue from <output>.state if it exists."),
+    force: bool = typer.Option(
+        False, help="Replace an existing KinRT checkpoint at -o (and its .state). Any other file there is refused."
+    ),
     init_from: Optional[Path] = typer.Option(
         None, help="Fine-tune: start from this checkpoint's weights (same preset and routing), a fresh optimizer and schedule."
     ),
@@ -175,8 +181,9 @@ def train_cmd(
     """Train a KinRT policy (flow matching + supervised router + balanced sampling) on CPU."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from export.train import TrainConfig, train
+    from export.train import TrainConfig, check_train_output, train
 
+    check_train_output(output, force, resume)  # before the data is loaded
     tc = TrainConfig(
         preset=preset,
         routing=routing,
@@ -265,6 +272,11 @@ def export_cmd(
         "delta",
         help="openpi: delta if the model was trained on arm joints relative to the state (KinRT's DIYRobot configs), else absolute.",
     ),
+    units: Optional[str] = typer.Option(
+        None,
+        help="Units of the checkpoint's state and actions when its metadata does not say: rad (default; arm joints in radians, "
+        "grippers in metres) or deg (the DIYRobot's recordings: degrees, grippers as motor angle). The robot converts at its boundary.",
+    ),
 ):
     """Fold the router and each top-1 expert into ONNX graphs, check parity against torch, write a bundle."""
     import os
@@ -312,6 +324,7 @@ def export_cmd(
             prompt_format=prompt_format,
             prompt_state_dim=None if isinstance(checkpoint, Path) else checkpoint.extra["source"].get("prompt_state_dim"),
             release_model=True,  # nothing here runs the torch model after parity: free it before ORT loads the graphs
+            units=units,
         )
         if quantize:
             manifest = quantize_bundle(

@@ -16,7 +16,9 @@ so labelling a chunk later needs numpy only; scikit-learn is used to fit.
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from sklearn.cluster import KMeans
@@ -28,6 +30,22 @@ from kinrt_edge.data.archetypes import SOURCES, ArchetypeLabels, ArchetypeModel,
 from kinrt_edge.data.dataset import ACTION_HORIZON, DemoDataset
 
 PAPER_ROBOTWIN_SHARES = (36.3, 46.0, 4.4, 13.3)  # % per cluster, 162,545 RoboTwin frames
+
+
+LABELS_KEYS = {"format_version", "labels", "k", "source", "episode_index", "frame_index"}  # what save_labels writes
+
+
+def is_labels_file(path: Path) -> bool:
+    """Whether ``path`` is a labels file that `kinrt-edge cluster` wrote (the only file ``cluster -o`` replaces),
+    by its keys, of any format version: an older labels file is replaced too, any other .npz never."""
+    try:
+        loaded = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # not a .npy/.npz at all (BadZipFile: a broken one)
+        return False
+    if not isinstance(loaded, np.lib.npyio.NpzFile):  # a single .npy array
+        return False
+    with loaded:
+        return LABELS_KEYS <= set(loaded.files)
 
 
 def fit_archetypes(

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import onnx_ir as ir
 import onnxscript.optimizer
 import onnxscript.rewriter
@@ -32,7 +33,8 @@ from export.merged_experts import add_merged_experts
 from export.parity import check_parity, parity_samples, rtc_spec
 from kinrt_edge.core.errors import ExportError
 from kinrt_edge.core.graph_io import EXPERT_INPUTS, EXPERT_OUTPUTS, PREFIX_OUTPUTS, prefix_input_names
-from kinrt_edge.core.manifest import CONTRACT_KEY, Manifest, contract_digest, write_manifest
+from kinrt_edge.core.manifest import CONTRACT_KEY, UNITS, Manifest, contract_digest, write_manifest
+from kinrt_edge.runtime.units import radian_problems
 
 FP32_TOLERANCE = 1e-4
 # Fold only small constants: big weights must stay separate initializers (shared halves, dedup).
@@ -130,6 +132,38 @@ def _write_graphs(model, sample, steps: int, digest: str, tmp: Path, progress, f
     return prefix_spec, expert_specs, sharing
 
 
+def resolve_units(ckpt: Checkpoint, units: str | None) -> str:
+    """The units of the checkpoint's state and actions: what its metadata says (``extra["units"]``, written by whoever
+    made it from a dataset that records them), else ``units`` (--units), else rad. Radians whose arm statistics reach
+    beyond 2 pi are refused: such a checkpoint was trained in degrees."""
+    recorded = ckpt.extra.get("units")
+    for what, value in (("--units", units), ("the checkpoint's metadata units", recorded)):
+        if value is not None and value not in UNITS:
+            raise ExportError(f"{what} {value!r}: choose {' or '.join(UNITS)}")
+    if recorded is not None and units is not None and recorded != units:
+        raise ExportError(f"--units {units}, but the checkpoint's metadata says its state and actions are in {recorded}; drop --units")
+    resolved = recorded or units or "rad"
+    if resolved == "rad":
+        problems = radian_problems(ckpt.joint_names, {"state": ckpt.state_stats, "actions": ckpt.action_stats})
+        if problems:
+            raise ExportError(
+                f"the checkpoint's statistics cannot be radians ({'; '.join(problems[:3])}{'; ...' if len(problems) > 3 else ''}: "
+                "beyond 2 pi); if it was trained in degrees (the DIYRobot's recordings), pass --units deg"
+            )
+    return resolved
+
+
+def _start_pose(ckpt: Checkpoint) -> tuple[float, ...] | None:
+    """The demonstrations' mean first state `train` recorded (the checkpoint's units); None for an imported checkpoint."""
+    pose = ckpt.extra.get("start_pose")
+    if pose is None:
+        return None
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (len(ckpt.joint_names),) or not np.isfinite(pose).all():
+        raise ExportError(f"the checkpoint's start_pose must be {len(ckpt.joint_names)} finite numbers, got shape {pose.shape}")
+    return tuple(float(x) for x in pose)
+
+
 def export_bundle(
     checkpoint: str | Path | Checkpoint,
     out_dir: str | Path,
@@ -145,13 +179,16 @@ def export_bundle(
     release_model: bool = False,
     fuse: bool = True,
     merged: bool = True,
+    units: str | None = None,
 ) -> Manifest:
     """``tokenizer``: a SentencePiece `.model` file (PaliGemma's) the bundle carries and the runtime prompts with, in
     openpi's ``prompt_format`` (default: the one the model's state_mode takes); None keeps the checkpoint's tokenizer.
     ``release_model``: free the torch model's weights once parity's torch side has run (the model cannot run after;
     always done for a checkpoint loaded here), so a full-size model and its graphs are never in memory together.
     ``fuse``: rewrite the graphs into fewer, larger kernels (export.fusions; opset 23); False writes them as traced.
-    ``merged``: also write `experts.onnx`, every expert in one graph (export.merged_experts; two experts or more)."""
+    ``merged``: also write `experts.onnx`, every expert in one graph (export.merged_experts; two experts or more).
+    ``units``: of the state and actions, "rad" or "deg" (kinrt_edge/runtime/units.py), when the checkpoint does not say;
+    None: the checkpoint's, else rad."""
     out_dir = Path(out_dir)
     bundle_writer.check_target(out_dir, force)  # before loading: refusing must not wait for a large checkpoint
     bundle_writer.remove_stale_staging(out_dir)
@@ -170,6 +207,7 @@ def export_bundle(
         )
     if steps < 1:
         raise ExportError(f"--steps must be >= 1, got {steps}")
+    units = resolve_units(ckpt, units)
 
     if tokenizer is not None:  # before the parity samples: they are tokenized through the bundle's own tokenizer
         ckpt = replace(
@@ -182,7 +220,7 @@ def export_bundle(
     rtc = rtc_spec(cfg)
     with bundle_writer.staged_bundle(out_dir) as tmp:
         # what the graphs are exported for, sealed into the prefix graph (hashed in the manifest): see contract_digest
-        digest = contract_digest(cfg, steps, ckpt.joint_names, ckpt.delta_mask, ckpt.state_stats, ckpt.action_stats, ckpt.tokenizer, rtc)
+        digest = contract_digest(cfg, steps, ckpt.joint_names, ckpt.delta_mask, ckpt.state_stats, ckpt.action_stats, ckpt.tokenizer, rtc, units)
         prefix_spec, expert_specs, sharing = _write_graphs(model, samples[0], steps, digest, tmp, progress, fuse)
         if tokenizer is not None:  # hashed into the manifest's files with the graphs by write_manifest
             tokenizer_file.copy_into(ckpt.tokenizer, tokenizer, tmp)
@@ -211,6 +249,8 @@ def export_bundle(
             # the prompts `train` saw per task, so the runtime prompts each task the same way; None when unknown
             task_prompts=ckpt.extra.get("task_prompts"),
             rtc=rtc,
+            units=units,
+            start_pose=_start_pose(ckpt),
         )
         if merged:
             progress("merging the expert graphs into one (experts.onnx)")

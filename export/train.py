@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
+from export.checkpoint import KIND as CHECKPOINT_KIND
 from export.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from export.model import KinRTPolicy, init_for_training
 from export.sampling import BalancedSampler
@@ -36,6 +37,7 @@ from kinrt_edge.core import joints, tokenizer
 from kinrt_edge.core.config import ROUTINGS, preset
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.fsio import atomic_write
+from kinrt_edge.core.outputs import check_output
 from kinrt_edge.core.text import shorten
 from kinrt_edge.core.transforms import NormStats, ObservationTransform, StateMode, relative_to_state, scale_images
 from kinrt_edge.data.archetypes import load_labels
@@ -123,6 +125,7 @@ class TrainingData:
     task_index: np.ndarray  # (N,)
     transform: ObservationTransform  # the runtime's transforms, with this data's norm stats
     task_prompts: dict[str, str]  # task -> the prompt its episodes were recorded with (the checkpoint and bundle keep it)
+    start_pose: np.ndarray  # (robot dim,) the mean first state of the episodes: where the robot is brought before one
 
 
 def dataset_prompts(dataset: DemoDataset) -> dict[str, str]:
@@ -184,8 +187,9 @@ def load_training_data(
             f"re-collect with --image-size {cfg.image_size}"
         )
     check_prompts_fit(dataset, data_dir, cfg)
-    images, states, chunks, prompts = [], [], [], []
+    images, states, chunks, prompts, firsts = [], [], [], [], []
     for _, ep in dataset.iter_episodes():
+        firsts.append(ep.state[0])
         images.append(np.stack([ep.images[c] for c in cfg.camera_names], 1))  # (T, C, S, S, 3)
         states.append(ep.state)
         chunks.append(action_chunks(ep.actions, horizon)[0])
@@ -215,6 +219,7 @@ def load_training_data(
         task_index=table["task_index"],
         transform=transform,
         task_prompts=dataset_prompts(dataset),
+        start_pose=np.mean(firsts, axis=0),
     )
 
 
@@ -280,6 +285,38 @@ def start_from(model: KinRTPolicy, path: Path) -> None:
     model.load_state_dict(source.model.state_dict())
 
 
+def state_path_of(output: Path) -> Path:
+    """Where a training run keeps what resuming it needs: beside the checkpoint, ``<output>.state``."""
+    return output.with_name(output.name + ".state")
+
+
+def is_checkpoint(path: Path) -> bool:
+    """Whether ``path`` is a KinRT checkpoint (its kind), read without its tensors."""
+    payload = _peek(path)
+    return isinstance(payload, dict) and payload.get("kind") == CHECKPOINT_KIND
+
+
+def is_train_state(path: Path) -> bool:
+    """Whether ``path`` is the resume state `train` writes beside its checkpoint."""
+    payload = _peek(path)
+    return isinstance(payload, dict) and {"model", "optimizer", "sampler", "step"} <= set(payload)
+
+
+def _peek(path: Path):
+    try:  # mmap: the tensors stay on disk; a foreign or broken file is simply not ours
+        return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception:
+        return None
+
+
+def check_train_output(output: Path, force: bool, resume: bool) -> None:
+    """Refuse, before the data is loaded, a checkpoint or state path holding anything but this command's own kind;
+    its own kind is replaced with ``force``, or continued with ``resume`` when its state is there to continue."""
+    state = state_path_of(output)
+    resumable = check_output(state, "a training state (<checkpoint>.state)", is_train_state, force or resume, command="kinrt-edge train")
+    check_output(output, "a KinRT checkpoint", is_checkpoint, force or (resume and resumable), command="kinrt-edge train")
+
+
 def train(
     data_dir: Path,
     labels_path: Path | None,
@@ -327,7 +364,7 @@ def train(
     # Flow-matching samples from the EMA weights are smoother than from the last step's (the raw
     # weights jitter with the lr); the first update copies the weights, so a resumed run needs no warmup.
     ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(tc.ema_decay), use_buffers=True) if tc.ema_decay > 0 else None
-    state_path = output.with_name(output.name + ".state")
+    state_path = state_path_of(output)
     start, history = 0, []
     if resume and state_path.is_file():
         state = torch.load(state_path, weights_only=True)
@@ -344,6 +381,7 @@ def train(
         model.eval()
         extra = {"train": asdict(tc), "step": step, "history": history[-50:], "num_frames": int(len(data.labels))}
         extra["task_prompts"] = data.task_prompts  # the exporter copies it into the manifest: run/eval prompt with these
+        extra["start_pose"] = [float(x) for x in data.start_pose]  # and this: `run --robot` approaches it first
         if init_from is not None:
             extra["init_from"] = str(init_from)
         if ema is not None:

@@ -12,8 +12,9 @@
 Every motor is spoken to through its family's ``MotorProtocol`` (``motor_protocol``,
 chosen by the table's ``family``): the driver itself knows no frame layout. Every
 MIT frame is built by ``_mit_frame``, which refuses any value outside the table's
-soft limits, rate limit or gains: no frame outside limits leaves the bridge,
-whatever the caller passes. Cycles are paced to at most one per
+soft limits, rate limit or gains, or (a calibrated table) outside the range its calibration
+saw the motor move through (``measured_min..measured_max``, motor rad): no frame outside
+limits leaves the bridge, whatever the caller passes or a file says. Cycles are paced to at most one per
 ``period_s``, so the per-cycle rate limit is also a bound in wall time.
 The motors' own timeout (set at open) disables them if the host stops sending.
 A motor whose table ``role`` is "held" (the DIYRobot's base wheels and lift during arm
@@ -34,14 +35,18 @@ from enum import Enum
 import can
 import numpy as np
 
-from firmware_bridge.errors import BridgeError, MotorSetupError, MotorSilentError, ProtocolError, SafeStateError
+from firmware_bridge.errors import BridgeError, MotorSetupError, MotorSilentError, MotorTableError, ProtocolError, SafeStateError
 from firmware_bridge.motor_protocol import DISABLED, Frame, MotorProtocol, SetupStep, Status, StepKind, protocol_for
-from firmware_bridge.motor_table import MotorTable
+from firmware_bridge.motor_table import MotorTable, check_devices
+from firmware_bridge.robstride_at import serial_port_hint
 from firmware_bridge.watchdog import Trip, TripKind, Watchdog
 
 log = logging.getLogger("firmware_bridge")
 
 SETUP_TRIES = 3  # rounds of retries for a motor that does not answer at start-up or shutdown
+AT_INTERFACE = "robstride_at"
+SERIAL_INTERFACES = ("slcan", "serial", "seeedstudio", "robotell")  # python-can interfaces on a serial port (a tty)
+MEASURED_SLACK = 1e-9  # motor rad: float round-off of joint -> motor at the edge of the measured range
 
 
 class Phase(Enum):
@@ -119,6 +124,14 @@ class MotorBus:
         specs = {ch: table.channel(ch) for ch in dict.fromkeys(self._channel_of)}
         self.channels: dict[str, tuple[str, str]] = {ch: (s.interface or interface, s.device or ch) for ch, s in specs.items()}
         self._options = {ch: dict(s.options) for ch, s in specs.items()}
+        # One physical bus per channel, checked before anything opens: else an id on two channels reaches two motors.
+        on_robot = [x.joint for x in table.motors if x.channel is None]
+        if on_robot and channel in table.channel_names:
+            raise MotorTableError(
+                f"{table.source}: the robot channel {channel!r} is also a channel of the table, so {', '.join(on_robot)} (no "
+                f"channel) and the motors of channel {channel!r} would share one bus unchecked; open the robot on another channel"
+            )
+        check_devices({ch: device for ch, (_, device) in self.channels.items()}, table.source)
         self._proto: list[MotorProtocol] = [protocol_for(m.family) for m in self.motors]
         self._by_reply = {(ch, p.family, p.reply_key(m)): i for i, (ch, m, p) in enumerate(zip(self._channel_of, self.motors, self._proto))}
         self._families_on = {
@@ -127,7 +140,17 @@ class MotorBus:
         m = self.motors
         self._lower = np.array([x.lower for x in m])
         self._upper = np.array([x.upper for x in m])
-        self._rest = np.array([x.rest for x in m])
+        # The range each calibrated motor was seen moving through, in joint units: a second bound that no edited
+        # table or calibration can widen. _lo/_hi: both bounds together, what every setpoint is clipped to.
+        seen = np.array([_measured_joint_range(x) for x in m]).reshape(len(m), 2)
+        self._seen_lo, self._seen_hi = seen[:, 0], seen[:, 1]
+        self._lo, self._hi = np.maximum(self._lower, self._seen_lo), np.minimum(self._upper, self._seen_hi)
+        for i in np.flatnonzero(self._lo > self._hi):
+            raise MotorTableError(
+                f"{table.source}: {m[i].joint}: the soft limits [{m[i].lower:g}, {m[i].upper:g}] lie outside the measured range "
+                f"{_measured(m[i])} of its calibration ({table.calibration}): calibrate the robot again"
+            )
+        self._rest = np.clip(np.array([x.rest for x in m]), self._lo, self._hi)
         self._max_step = np.array([x.max_velocity for x in m]) * period_s
         self._kp = np.array([x.kp for x in m])
         self._kd = np.array([x.kd for x in m])
@@ -168,9 +191,7 @@ class MotorBus:
                 self._close_buses()
                 where = f"{ch!r}" if device == ch else f"{ch!r} ({device})"
                 raise MotorSetupError(
-                    f"cannot open CAN channel {where} with interface {interface!r}: {err}. "
-                    f"For socketcan bring it up first (sudo ip link set {device} up type can bitrate {self.bitrate}); "
-                    "for a USB adapter name its python-can interface (slcan, pcan, robstride_at, ...)"
+                    f"cannot open CAN channel {where} with interface {interface!r}: {err}{_open_hint(interface, device, self.bitrate)}"
                 ) from None
         self.phase = Phase.OPEN
         try:
@@ -285,9 +306,9 @@ class MotorBus:
                 raise MotorSetupError(f"motors did not enable: {', '.join(refused)}")
             # kp = 0: no spring toward any setpoint, only damping (kd) so the arm cannot drop while we read it.
             zeros = np.zeros(len(self.motors))
-            self._cycle(np.clip(self.positions, self._lower, self._upper), zeros, zeros, self._kd, track=False)
+            self._cycle(np.clip(self.positions, self._lo, self._hi), zeros, zeros, self._kd, track=False)
             self._check_inside_limits()
-            self.setpoints = np.clip(self.positions, self._lower, self._upper)
+            self.setpoints = np.clip(self.positions, self._lo, self._hi)
             self._rest = np.where(self._held, self.setpoints, self._rest)  # parking leaves a held motor where it is held
             ramp = max(1, math.ceil(self.settings.enable_ramp_s / self.period_s))
             for k in range(1, ramp + 1):
@@ -315,9 +336,11 @@ class MotorBus:
 
     def _check_inside_limits(self, warn_only: bool = False) -> None:
         outside = [
-            f"{self.labels[i]} at {q:.3f} (soft limits [{self._lower[i]:g}, {self._upper[i]:g}])"
+            f"{self.labels[i]} at {q:.3f} (soft limits [{self._lower[i]:g}, {self._upper[i]:g}]"
+            + (f", measured range {_measured(self.motors[i])}" if self.motors[i].measured_min is not None else "")
+            + ")"
             for i, q in enumerate(self.positions)
-            if not self._lower[i] <= q <= self._upper[i]
+            if not self._lo[i] <= q <= self._hi[i]
         ]
         if outside and warn_only:  # a dry run of an uncalibrated table: report, there is nothing to enable
             self.warnings.append(f"uncalibrated joints outside their soft limits: {'; '.join(outside)}")
@@ -383,11 +406,21 @@ class MotorBus:
         why += [
             (self.joints[i], f"{t[i]:g} outside [{self._lower[i]:g}, {self._upper[i]:g}]: clamped") for i in np.flatnonzero(clipped != t)
         ]
+        inside = np.clip(clipped, self._seen_lo, self._seen_hi)
+        why += [
+            (
+                self.joints[i],
+                f"{clipped[i]:g} outside the measured range {_measured(self.motors[i])} = joint [{self._seen_lo[i]:g}, "
+                f"{self._seen_hi[i]:g}]: clamped",
+            )
+            for i in np.flatnonzero(inside != clipped)
+        ]
+        clipped = inside
         wanted = clipped - self.setpoints
         step = np.clip(wanted, -self._max_step, self._max_step)
         # Report only real cuts, not the float slack of a target planned exactly at the limit.
         why += [(self.joints[i], "faster than max_velocity: rate-limited") for i in np.flatnonzero(np.abs(step - wanted) > 1e-9)]
-        q = np.clip(self.setpoints + step, self._lower, self._upper)
+        q = np.clip(self.setpoints + step, self._lo, self._hi)
         merged: dict[str, list[str]] = {}
         for joint, reason in why:
             merged.setdefault(joint, []).append(reason)
@@ -397,17 +430,20 @@ class MotorBus:
         return q, step / self.period_s, limited
 
     def _mit_frame(self, i: int, q: float, v: float, kp: float, kd: float) -> Frame:
-        """The last line of defence: refuse to build any frame outside the table's limits."""
+        """The last line of defence: refuse to build any frame outside the table's limits or the measured range."""
         m = self.motors[i]
         ok = (
             math.isfinite(q)
             and m.lower <= q <= m.upper
+            and (m.measured_min is None or m.measured_min - MEASURED_SLACK <= m.to_motor(q) <= m.measured_max + MEASURED_SLACK)
             and abs(v) <= m.max_velocity * (1 + 1e-9)
             and 0.0 <= kp <= m.kp
             and 0.0 <= kd <= max(m.kd, self.settings.damping_kd)
         )
         if not ok:
-            raise BridgeError(f"refusing to send {m.joint} q={q!r} v={v!r} kp={kp!r} kd={kd!r}: outside the table's limits")
+            raise BridgeError(
+                f"refusing to send {m.joint} q={q!r} v={v!r} kp={kp!r} kd={kd!r}: outside the table's limits or the measured range"
+            )
         v = max(-m.max_velocity, min(m.max_velocity, v))
         return self._proto[i].mit(m, m.to_motor(q), m.velocity_to_motor(v), kp, kd, 0.0)
 
@@ -506,7 +542,7 @@ class MotorBus:
         dead: set[str] = set()
         first = True
         while True:
-            hold = np.clip(np.where(np.isfinite(self.positions), self.positions, self.setpoints), self._lower, self._upper)
+            hold = np.clip(np.where(np.isfinite(self.positions), self.positions, self.setpoints), self._lo, self._hi)
             frames = {i: self._mit_frame(i, hold[i], zeros[i], 0.0, kd[i]) for i in range(n)}
             if not first:  # the first damping frames go out at once, in the cycle that tripped
                 self._pace()
@@ -695,6 +731,29 @@ class MotorBus:
         self.states[i] = status
         self.watchdog.replied(i, time.monotonic())
         return True
+
+
+def _open_hint(interface: str, device: str, bitrate: int) -> str:
+    """What to do about a channel that did not open, by kind: a serial adapter is a tty, not a network interface."""
+    if interface == AT_INTERFACE:
+        return ""  # the adapter's own error already says what to check on its serial port
+    if interface in SERIAL_INTERFACES:
+        return f"; {serial_port_hint(device)}"
+    if interface == "socketcan":
+        return f". Bring it up first (sudo ip link set {device} up type can bitrate {bitrate})"
+    return ". For a USB adapter name its python-can interface (slcan, pcan, robstride_at, ...)"
+
+
+def _measured_joint_range(m) -> tuple[float, float]:
+    """The range the calibration saw ``m`` move through, in joint units; unbounded when uncalibrated."""
+    if m.measured_min is None or m.measured_max is None:
+        return (-math.inf, math.inf)
+    ends = (m.to_joint(m.measured_min), m.to_joint(m.measured_max))
+    return (min(ends), max(ends))
+
+
+def _measured(m) -> str:
+    return f"[{m.measured_min:.4f}, {m.measured_max:.4f}] motor rad"
 
 
 def _same_step(steps: dict[int, SetupStep]) -> list[dict[int, SetupStep]]:

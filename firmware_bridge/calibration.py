@@ -15,7 +15,11 @@ motors stay disabled. From the motor positions read (motor rad):
 
 Refused, with one ``CalibrationError`` naming the file (or recording), the joint and the field:
 a rest outside the range seen, a range under 5 degrees (motor side) or a joint never seen moving,
-motor ids or joints that are not the table's. The file is TOML, written atomically (a temp file,
+motor ids or joints that are not the table's. A file is also checked against itself, since a hand may
+have edited it: its ``direction``, ``scale`` and ``zero_offset`` must reproduce its own measured rest
+(a gripper: its measured travel) within ``TOLERANCE_RAD``, and its limits must lie inside the range seen,
+mapped through them; against the table, a rotary joint's ``direction`` and ``scale`` must be the table's.
+Whatever a file says, the bridge never commands a motor past ``measured_min..measured_max`` (``bus``). The file is TOML, written atomically (a temp file,
 then ``os.replace``): a refused or interrupted calibration leaves any older file as it was.
 """
 
@@ -37,6 +41,10 @@ from firmware_bridge.motor_table import JointMotor, MotorTable, check_representa
 FORMAT = 1
 MIN_RANGE_RAD = math.radians(5.0)  # the host's rule: a range narrower than this was not really swept
 STILL_RAD = math.radians(0.2)  # below this a joint was never seen moving (encoder noise)
+# Motor rad: how far a file's mapping may miss its own readings (a 16-bit feedback step is 0.0004 rad; an
+# edited direction, scale or zero offset misses by tenths of a rad).
+TOLERANCE_RAD = 0.01
+REDO = "make a new calibration with kinrt-edge calibrate (an edited file is not trusted)"
 
 
 def is_gripper(m: JointMotor) -> bool:
@@ -167,6 +175,7 @@ def _joint(m: JointMotor, rest, lo, hi, source: str) -> JointCalibration:
         max_velocity = m.max_velocity
     j = JointCalibration(m.joint, m.motor_id, rest, lo, hi, direction, zero, scale, lower, upper, m.rest, max_velocity)
     _check_mapped(m, j, source)
+    _check_consistent(j, fail)
     return j
 
 
@@ -188,6 +197,92 @@ def _check_measured(rest: float, lo: float, hi: float, fail) -> None:
         )
 
 
+def _check_consistent(j: JointCalibration, fail) -> None:
+    """The file's mapping must reproduce what it measured: an edited direction, scale or zero offset would put
+    every joint somewhere the calibration never saw it (once 3.40 rad on an elbow whose URDF stops at 2.7)."""
+    if j.joint.endswith("gripper"):
+        _check_gripper(j, fail)
+    else:
+        predicted = j.direction * j.scale * j.rest + j.zero_offset
+        if abs(predicted - j.measured_rest) > TOLERANCE_RAD:
+            expected = j.measured_rest - j.direction * j.scale * j.rest
+            raise fail(
+                "zero_offset",
+                f"{j.zero_offset:.4f} puts the rest pose ({j.rest:g} rad) at motor {predicted:.4f} rad, not at its measured_rest "
+                f"{j.measured_rest:.4f} rad: expected {expected:.4f} +- {TOLERANCE_RAD:g}; {REDO}",
+            )
+    _check_range(j, fail)
+
+
+def _check_gripper(j: JointCalibration, fail) -> None:
+    """A gripper's direction, scale and zero all come from its measured travel: recompute them as ``_joint`` does."""
+    lo, hi, rest = j.measured_min, j.measured_max, j.measured_rest
+    direction = 1 if rest - lo <= hi - rest else -1  # the closed end is the one nearer the rest reading
+    if j.direction != direction:
+        near = "measured_min" if direction == 1 else "measured_max"
+        raise fail(
+            "direction",
+            f"{j.direction} puts the closed end (lower) at the far end of the travel, but the gripper rested at "
+            f"{rest:.4f} rad, nearer {near}: expected {direction}; {REDO}",
+        )
+    travel = j.scale * (j.upper - j.lower)
+    if abs(travel - (hi - lo)) > TOLERANCE_RAD:
+        expected = (hi - lo) / (j.upper - j.lower)
+        raise fail(
+            "scale",
+            f"{j.scale:g} maps the finger travel [{j.lower:g}, {j.upper:g}] m to {travel:.4f} rad of motor travel, but the "
+            f"measured travel [{lo:.4f}, {hi:.4f}] is {hi - lo:.4f} rad: expected {expected:.4f}; {REDO}",
+        )
+    closed = lo if direction == 1 else hi
+    predicted = direction * j.scale * j.lower + j.zero_offset
+    if abs(predicted - closed) > TOLERANCE_RAD:
+        expected = closed - direction * j.scale * j.lower
+        raise fail(
+            "zero_offset",
+            f"{j.zero_offset:.4f} puts the closed end (lower {j.lower:g} m) at motor {predicted:.4f} rad, not at the measured "
+            f"closed end {closed:.4f} rad (the one nearer measured_rest {rest:.4f}): expected {expected:.4f} +- {TOLERANCE_RAD:g}; {REDO}",
+        )
+
+
+def _seen(j: JointCalibration, direction: int, scale: float) -> tuple[float, float]:
+    """The range seen (measured_min..measured_max, motor rad) in joint units, through ``direction`` and ``scale``."""
+    ends = ((j.measured_min - j.zero_offset) / (direction * scale), (j.measured_max - j.zero_offset) / (direction * scale))
+    return min(ends), max(ends)
+
+
+def _check_range(j: JointCalibration, fail) -> None:
+    """The limits must lie inside the range seen; a miss names the field most likely edited."""
+    unit = "m" if j.joint.endswith("gripper") else "rad"
+    tol = TOLERANCE_RAD / j.scale  # joint units
+    lo, hi = _seen(j, j.direction, j.scale)
+    low_ok, high_ok = j.lower >= lo - tol, j.upper <= hi + tol
+    if low_ok and high_ok:
+        return
+    seen = f"the measured range [{j.measured_min:.4f}, {j.measured_max:.4f}] rad (motor)"
+    limits = f"the limits [{j.lower:g}, {j.upper:g}] {unit}"
+    flipped = _seen(j, -j.direction, j.scale)
+    if j.lower >= flipped[0] - tol and j.upper <= flipped[1] + tol:
+        raise fail(
+            "direction",
+            f"{j.direction} maps {seen} to [{lo:.4f}, {hi:.4f}] {unit}, which does not hold {limits}; direction "
+            f"{-j.direction} does: expected {-j.direction}; {REDO}",
+        )
+    if not low_ok and not high_ok and lo < 0 < hi and j.lower < 0 < j.upper:
+        # Too steep a scale shrinks the range seen about the joint's zero on both sides at once.
+        largest = min(lo * j.scale / j.lower, hi * j.scale / j.upper)
+        raise fail(
+            "scale",
+            f"{j.scale:g} maps {seen} to [{lo:.4f}, {hi:.4f}] {unit}, narrower on both sides than {limits}: "
+            f"expected {largest:.3g} or less; {REDO}",
+        )
+    field, value, bound = ("lower", j.lower, f"lower >= {lo:.4f}") if not low_ok else ("upper", j.upper, f"upper <= {hi:.4f}")
+    raise fail(
+        field,
+        f"{value:.4f} {unit} lies outside {seen}, which direction, scale and zero_offset map to [{lo:.4f}, {hi:.4f}] {unit}: "
+        f"expected {bound}; {REDO}",
+    )
+
+
 def _check_mapped(m: JointMotor, j: JointCalibration, source: str) -> None:
     """What the table needs of the values: a range, the rest pose inside it, a mapping the motor can carry."""
     if not j.lower < j.upper:
@@ -202,7 +297,15 @@ def _check_mapped(m: JointMotor, j: JointCalibration, source: str) -> None:
 
 def _mapped(m: JointMotor, j: JointCalibration) -> JointMotor:
     return replace(
-        m, direction=j.direction, zero_offset=j.zero_offset, scale=j.scale, lower=j.lower, upper=j.upper, max_velocity=j.max_velocity
+        m,
+        direction=j.direction,
+        zero_offset=j.zero_offset,
+        scale=j.scale,
+        lower=j.lower,
+        upper=j.upper,
+        max_velocity=j.max_velocity,
+        measured_min=j.measured_min,  # the bridge never commands the motor past the range seen
+        measured_max=j.measured_max,
     )
 
 
@@ -214,6 +317,7 @@ def check_matches(table: MotorTable, calibration: Calibration) -> None:
     ours = [(m.joint, m.motor_id) for m in calibrated_motors(table)]
     theirs = [(j.joint, j.motor_id) for j in calibration.joints]
     if ours == theirs:
+        _check_built(table, calibration)
         return
     for k, (a, b) in enumerate(zip(ours, theirs)):
         if a != b:
@@ -225,6 +329,21 @@ def check_matches(table: MotorTable, calibration: Calibration) -> None:
         f"{calibration.source}: calibrates {len(theirs)} joints, {table.source} has {len(ours)}: made for another table "
         f"({calibration.table}); calibrate this robot with kinrt-edge calibrate"
     )
+
+
+def _check_built(table: MotorTable, calibration: Calibration) -> None:
+    """A rotary joint's direction and scale are how the robot is built: ``calibrate`` copies the table's, so a
+    calibration whose own differ was edited (or made for a table since changed) and its zero offset is not this robot's."""
+    for m, j in zip(calibrated_motors(table), calibration.joints):
+        if is_gripper(m):  # measured, checked against its own travel on reading
+            continue
+        for field in ("direction", "scale"):
+            ours, theirs = getattr(m, field), getattr(j, field)
+            if not math.isclose(ours, theirs, rel_tol=1e-9):
+                raise CalibrationError(
+                    f"{calibration.source}: {m.joint}.{field}: {theirs:g} but {table.source} has {ours:g} (how the robot is "
+                    f"built; calibrate copies it): expected {ours:g}; {REDO}"
+                )
 
 
 def apply_calibration(table: MotorTable, calibration: Calibration) -> MotorTable:
@@ -310,5 +429,6 @@ def _parse(data: dict, source: str) -> Calibration:
             raise fail(where, "upper", f"the limits [{j.lower:g}, {j.upper:g}] must hold the rest pose {j.rest:g}")
         if not j.max_velocity > 0:
             raise fail(where, "max_velocity", f"must be positive, got {j.max_velocity!r}")
+        _check_consistent(j, lambda field, problem, name=j.joint: CalibrationError(f"{source}: {name}.{field}: {problem}"))
         joints.append(j)
     return Calibration(data["table"], data["created"], tuple(joints), source)

@@ -25,6 +25,7 @@ and ``park_tolerance`` are motor units, the same meaning on every motor. ``motor
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
@@ -81,6 +82,10 @@ class JointMotor:
     family: str = "damiao"  # the motor family (its protocol); see ``FAMILY_MODELS``
     motor_limits: tuple[tuple[str, float], ...] = ()  # RobStride: (limit_spd, limit_cur, limit_torque) pairs
     role: str = "joint"  # "joint": driven by the caller's targets; "held": held still at its pose at enable (``ROLES``)
+    # Motor rad: the range a calibration saw this motor move through (None: uncalibrated). The bus never commands
+    # it past these, whatever lower/upper say (``firmware_bridge.calibration``).
+    measured_min: float | None = None
+    measured_max: float | None = None
 
     def to_motor(self, q: float) -> float:
         return self.direction * self.scale * q + self.zero_offset
@@ -134,6 +139,7 @@ class MotorTable:
     channels: tuple[ChannelSpec, ...] = ()  # the declared [channels.NAME] tables
     calibration_required: bool = False  # [calibration] required: no enable until a calibration is applied
     calibration: str | None = None  # the calibration file applied (firmware_bridge.calibration), None: none
+    control_hz: float | None = None  # [bus] control_hz: the rate this robot is commanded at (the robot's fact, never a server's)
 
     @property
     def joints(self) -> tuple[str, ...]:
@@ -163,6 +169,8 @@ class MotorTable:
             if not isinstance(device, str) or not device:
                 raise MotorTableError(f"{self.source}: channel {name!r}: the device must be a non-empty string, got {device!r}")
         channels = [replace(self.channel(n), device=devices.get(n, self.channel(n).device)) for n in known]
+        # An override may point two channels at one adapter: every id on both would then reach two motors.
+        check_devices({c.name: c.device or c.name for c in channels}, self.source)
         return replace(self, channels=tuple(c for c in channels if c.interface is not None or c.device is not None))
 
     def motor(self, joint: str) -> JointMotor:
@@ -196,7 +204,7 @@ class MotorTable:
 
 # --- validation ------------------------------------------------------------------------------------------
 
-_BUS_FIELDS = {"bitrate": 1_000_000, "motor_timeout_ms": 100.0}
+_BUS_FIELDS = {"bitrate": 1_000_000, "motor_timeout_ms": 100.0, "control_hz": None}
 _MOTOR_REQUIRED = ("joint", "motor_id", "model", "kp", "kd", "lower", "upper", "max_velocity")
 _MOTOR_OPTIONAL = {
     "role": "joint",
@@ -256,6 +264,8 @@ def _parse(data: dict, source: str) -> MotorTable:
     bus = {**_BUS_FIELDS, **_check_keys(where, data.get("bus", {}), set(_BUS_FIELDS))}
     bitrate = where.number(bus, "bitrate", lo=10_000, hi=8_000_000, integer=True)
     timeout_ms = where.number(bus, "motor_timeout_ms", lo=0.05, hi=200_000.0)
+    # The robot's own control rate; above 200 Hz no bus of these motors answers a full cycle in time.
+    control_hz = None if bus["control_hz"] is None else where.number(bus, "control_hz", lo=1.0, hi=200.0)
 
     where = _Where(source, "bridge")
     defaults = {f.name: f.default for f in fields(BridgeSettings)}
@@ -284,7 +294,7 @@ def _parse(data: dict, source: str) -> MotorTable:
     motors = tuple(_parse_motor(i, entry, models, bridge, source) for i, entry in enumerate(entries))
     _check_unique(motors, source)
     channels = _parse_channels(data.get("channels", {}), motors, source)
-    return MotorTable(motors, bitrate, timeout_ms, bridge, source, channels, calibration_required=required)
+    return MotorTable(motors, bitrate, timeout_ms, bridge, source, channels, calibration_required=required, control_hz=control_hz)
 
 
 def _parse_channels(raw: Any, motors: tuple[JointMotor, ...], source: str) -> tuple[ChannelSpec, ...]:
@@ -308,15 +318,29 @@ def _parse_channels(raw: Any, motors: tuple[JointMotor, ...], source: str) -> tu
                 "channel", f"{m.channel!r} is not a declared channel; declared: {', '.join(names)}"
             )
     used = {m.channel for m in motors}
-    devices: dict[str, str] = {}
     for c in channels:
         if c.name not in used:
             raise _Where(source, f"channels.{c.name}").fail("device", "no motor uses this channel")
-        device = c.device or c.name
-        if device in devices:
-            raise _Where(source, f"channels.{c.name}").fail("device", f"{device!r} is already the device of channel {devices[device]!r}")
-        devices[device] = c.name
+    check_devices({c.name: c.device or c.name for c in channels}, source)
     return tuple(channels)
+
+
+def check_devices(devices: Mapping[str, str], source: str) -> None:
+    """Refuse two channels (name -> device) on one device: one physical bus, on which the ids of both channels are
+    reachable twice (a target for right_joint1 would move left_joint1). A path is compared through its links
+    (``/dev/diyrobot/follower-left`` and the ``/dev/ttyUSB0`` it names are one adapter)."""
+    seen: dict[str, tuple[str, str]] = {}  # physical device -> (channel, device as named)
+    for name, device in devices.items():
+        physical = os.path.realpath(device) if device.startswith("/") else device
+        if physical in seen:
+            other, named = seen[physical]
+            same = "" if named == device else f" ({named!r}; both are {physical!r})"
+            raise _Where(source, f"channels.{name}").fail(
+                "device",
+                f"{device!r} is already the device of channel {other!r}{same}: two channels on one bus reach every id twice; "
+                f"give each channel its own adapter or CAN interface (a table's [channels.NAME] device, or --channel NAME=DEVICE)",
+            )
+        seen[physical] = (name, device)
 
 
 def _parse_motor(i: int, entry: Any, models: dict[str, MappingRanges], bridge: BridgeSettings, source: str) -> JointMotor:

@@ -22,6 +22,7 @@ driver's watchdog can put the robot in its safe state.
 
 from __future__ import annotations
 
+import errno
 import logging
 import select
 import threading
@@ -46,6 +47,20 @@ MAX_FRAME_LENGTH = MIN_FRAME_LENGTH + MAX_DATA_LENGTH
 
 ADAPTER_BITRATE = 1_000_000  # RobStride's CAN bus rate; no command is known that sets the adapter's rate
 MIN_BAUDRATE, MAX_BAUDRATE = 115_200, 2_000_000
+
+
+def serial_port_hint(port: str, busy: bool = False) -> str:
+    """What to check when a serial adapter's port does not open: it is a tty, not a network interface, so no
+    ``ip link`` can bring it up."""
+    if busy:
+        return (
+            f"{port} is already open (it is opened exclusively): close the other program using it, and give each channel "
+            "of the motor table its own adapter (one adapter serves one arm)"
+        )
+    return (
+        f"check that the adapter is plugged in and {port} is its port (ls -l /dev/serial/by-id/), that you may open it "
+        "(the dialout group: sudo usermod -aG dialout $USER, then log in again), and that no other program has it open"
+    )
 
 
 class UnsupportedFrameError(can.CanError):
@@ -211,7 +226,10 @@ class RobStrideATBus(can.BusABC):
                 exclusive=True,
             )
         except (serial.SerialException, OSError, ValueError) as err:
-            raise can.CanInitializationError(f"cannot open the RobStride AT adapter on {channel!r}: {err}") from err
+            busy = getattr(err, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK)  # the exclusive lock is held
+            raise can.CanInitializationError(
+                f"cannot open the RobStride AT adapter on {channel!r}: {err}; {serial_port_hint(channel, busy)}"
+            ) from err
         try:
             self._drain_until_quiet(drain_quiet_s, drain_timeout_s)
         except can.CanOperationError as err:

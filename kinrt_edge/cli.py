@@ -70,6 +70,9 @@ def collect(
     dataset_format: str = typer.Option(
         "kinrt", "--format", help="kinrt (dataset.json + .npz, resumable) or lerobot (LeRobot v3.0: parquet + H.264 mp4, a new folder)."
     ),
+    force: bool = typer.Option(
+        False, help="Replace a dataset of this --format at -o (once the new one is complete). Any other file or folder is refused."
+    ),
 ) -> None:
     """Record scripted-expert demonstrations in the MuJoCo sim: cameras, joint state, commanded targets."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -80,6 +83,7 @@ def collect(
     tasks = resolve_tasks(task)
     if dataset_format not in collection.FORMATS:
         raise KinRTError(f"--format {shorten(dataset_format)!r}: choose one of {', '.join(collection.FORMATS)}")
+    replace = collection.check_collect_output(output, dataset_format, force)  # never another kind of file or folder
     check_output_folder(output, "--output")  # before the first episode is recorded
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=console) as progress:
         bars = {name: progress.add_task(name, total=episodes) for name in tasks}
@@ -99,6 +103,7 @@ def collect(
             keep_failed=keep_failed,
             on_episode=show,
             dataset_format=dataset_format,
+            replace=replace,
         )
     for name, tally in tallies.items():
         if tally.kept < episodes:
@@ -205,7 +210,7 @@ def run(
     seed: int = typer.Option(0, min=0, help="First episode seed (scene randomization and policy noise)."),
     max_steps: Optional[int] = typer.Option(None, min=1, help="Control steps per episode (default: the task's budget)."),
     record: Optional[Path] = typer.Option(None, help="Write a video (.mp4) of the camera views side by side."),
-    control_hz: Optional[float] = typer.Option(None, min=0.1, help="Control rate; must match the bundle's (default: the bundle's)."),
+    control_hz: Optional[float] = typer.Option(None, min=0.1, help="Control rate; must match the bundle's (sim default: the bundle's; robot: the motor table's [bus] control_hz, which this must equal)."),
     out: Path = typer.Option(Path("runs"), help="Folder for the episode summary JSON files."),
     actions_per_chunk: int = typer.Option(25, min=1, help="Actions executed from each chunk before switching."),
     delay: int = delay_option(),
@@ -256,6 +261,14 @@ def run(
     policy_timeout: float = typer.Option(
         2.0, min=0.05, help="Robot with --policy: seconds a server answer may take before the robot is stopped and parked."
     ),
+    start_pose: str = typer.Option(
+        "bundle",
+        help="Robot: where the arms go before the policy's first chunk: 'bundle' (the pose its demonstrations start from; "
+        "the URDF home pose when the bundle records none), 'rest' (the motor table's), or a JSON file of the 14 joints.",
+    ),
+    max_rejected_chunks: int = typer.Option(
+        3, min=1, help="End an episode after this many chunks in a row rejected by the safety layer, with its reason."
+    ),
 ):
     """Run a policy in closed loop: cameras -> runtime -> safety -> actuators, chunk after chunk."""
     if policy is not None and robot is None:
@@ -288,6 +301,8 @@ def run(
             out_dir=out,
             policy=policy,
             policy_timeout_s=policy_timeout,
+            start_pose=start_pose,
+            max_rejected_chunks=max_rejected_chunks,
         )
         run_robot(bundle, options, console)
         return
@@ -331,14 +346,17 @@ def serve_cmd(
         "openpi", help="openpi: openpi's websocket protocol (msgpack-numpy); diyrobot-tcp: the DIYRobot's 4-byte length + JSON."
     ),
     units: ServeUnits = typer.Option(
-        "rad", help="rad: state and actions as the bundle has them; deg: the client sends the state and gets actions in degrees."
+        "rad",
+        help="The client's units, whatever the bundle's: rad (radians, grippers in metres) or deg (the DIYRobot's: degrees, "
+        "grippers as motor angle in degrees, through --motors' gripper scale).",
     ),
+    motors: Optional[Path] = typer.Option(None, help="Motor table whose gripper scale maps finger travel to motor angle (default: the shipped one)."),
     threads: Optional[int] = typer.Option(None, min=1, callback=thread_count, help="ONNX Runtime intra-op threads (default: all cores)."),
 ):
     """Serve a policy to remote robots: openpi's websocket protocol (an unmodified openpi-client works) or the DIYRobot's TCP one."""
     from kinrt_edge.serving.serve import ServeOptions, serve
 
-    serve(bundle, ServeOptions(host=host, port=port, protocol=protocol, units=units, threads=threads), console)
+    serve(bundle, ServeOptions(host=host, port=port, protocol=protocol, units=units, motors=motors, threads=threads), console)
 
 
 @app.command("calibrate")

@@ -245,6 +245,37 @@ def test_rejected_chunks_keep_the_robot_still(demonstration, sim):
     np.testing.assert_array_equal(sent, np.repeat(start[None], len(sent), 0))
 
 
+def test_an_episode_of_rejected_chunks_ends_with_the_reason_instead_of_holding_for_ever(demonstration, sim):
+    states, targets = demonstration
+    start = sim.read_state()
+    stats, sent = run(sim, ReplayChunks(states, targets, poison=True, exact=False), 60, max_rejected_chunks=3)
+    assert stats.chunks == stats.rejected_chunks == 3 and stats.steps < 60
+    assert stats.stopped_by.startswith("3 chunks in a row rejected") and "left_joint4" in stats.stopped_by  # the NaN's joint
+    assert stats.summary()["stopped_by"] == stats.stopped_by
+    np.testing.assert_array_equal(sent, np.repeat(start[None], len(sent), 0))  # held still until it ended
+
+
+def test_without_a_limit_rejected_chunks_hold_until_the_step_budget(demonstration, sim):
+    states, targets = demonstration
+    stats, _ = run(sim, ReplayChunks(states, targets, poison=True, exact=False), 60, max_rejected_chunks=None)
+    assert stats.steps == 60 and stats.chunks == stats.rejected_chunks > 3 and stats.stopped_by is None
+
+
+def test_a_good_chunk_between_rejections_restarts_the_count(demonstration, sim):
+    states, targets = demonstration
+    policy = ReplayChunks(states, targets, exact=False)
+    calls = iter(range(1000))
+    poisoned = policy.infer
+
+    def every_third_is_good(*args, **kwargs):
+        policy.poison = next(calls) % 3 != 2  # two rejected, one good, ...
+        return poisoned(*args, **kwargs)
+
+    policy.infer = every_third_is_good
+    stats, _ = run(sim, policy, 60, max_rejected_chunks=3)
+    assert stats.stopped_by is None and stats.steps == 60 and stats.rejected_chunks >= 4
+
+
 def test_episode_summary_is_json_with_the_loop_figures(demonstration, sim):
     states, targets = demonstration
     stats, _ = run(sim, ReplayChunks(states, targets), 30)

@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from kinrt_edge.cli import app
-from kinrt_edge.core.joints import CAMERA_NAMES, DELTA_MASK
+from kinrt_edge.core.joints import CAMERA_NAMES, DELTA_MASK, GRIPPER_INDICES
 from kinrt_edge.data.dataset import DatasetError, DatasetMeta, Episode
 from kinrt_edge.data.lerobot_format import LeRobotKeys
 from kinrt_edge.data.lerobot_writer import LeRobotWriter
@@ -117,11 +117,21 @@ def write_v21(root, episodes, fps=20, cameras=DIY_CAMERAS, png_cameras=()):
     return root
 
 
+def in_robot_units(x, scale):
+    """What the reader makes of ``x``: ``scale`` 1 (radians) as it is; else degrees, a gripper's as its motor angle
+    (the shipped table's 50 motor rad per metre of travel)."""
+    x = np.asarray(x, np.float64)
+    if scale == 1.0:
+        return x.astype(np.float32)
+    per_joint = np.where(np.isin(np.arange(x.shape[-1]), GRIPPER_INDICES), scale / 50.0, scale)
+    return (x * per_joint).astype(np.float32)
+
+
 def assert_same_episodes(dataset, episodes, *, scale=1.0, pixel_tol=4.0):
     assert [e.num_frames for e in dataset.episodes] == [e.num_frames for e in episodes]
     for (info, got), want in zip(dataset.iter_episodes(), episodes):
-        assert np.array_equal(got.state, (want.state.astype(np.float64) * scale).astype(np.float32))
-        assert np.array_equal(got.actions, (want.actions.astype(np.float64) * scale).astype(np.float32))
+        np.testing.assert_allclose(got.state, in_robot_units(want.state, scale), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(got.actions, in_robot_units(want.actions, scale), rtol=1e-6, atol=1e-7)
         assert got.prompt == want.prompt and info.task == "pick_box"
         for camera in CAMERA_NAMES:
             assert np.abs(got.images[camera].astype(int) - want.images[camera]).mean() < pixel_tol, camera
@@ -168,8 +178,9 @@ def test_v21_in_degrees_with_diyrobot_camera_names_reads_as_radians(tmp_path):
     assert dataset.meta.control_hz == 20.0 and dataset.meta.image_size == 32
     assert_same_episodes(dataset, episodes, scale=math.pi / 180)
     state = np.concatenate([e.state for e in episodes]).astype(np.float64)
-    assert np.allclose(dataset.stats["state"]["mean"], state.mean(0) * math.pi / 180, atol=1e-5)  # episodes_stats pooled
-    assert np.allclose(dataset.stats["state"]["std"], state.std(0) * math.pi / 180, atol=1e-5)
+    # episodes_stats pooled, converted like the values (a gripper's motor degrees to metres of travel)
+    assert np.allclose(dataset.stats["state"]["mean"], in_robot_units(state.mean(0), math.pi / 180), atol=1e-5)
+    assert np.allclose(dataset.stats["state"]["std"], in_robot_units(state.std(0), math.pi / 180), atol=1e-5)
     resized = open_dataset(root, image_size=16)  # the training preset's size: resize-with-pad
     assert resized.load_episode(0).images["base_0_rgb"].shape == (9, 16, 16, 3)
     with pytest.raises(DatasetError, match="too far for radians.*--units deg"):

@@ -136,14 +136,20 @@ def test_dense_baseline_has_no_router_and_exports(dataset, tmp_path):
     assert read_manifest(tmp_path / "bundle").config.num_experts == 0
 
 
-def test_a_trained_bundle_lists_the_prompts_it_was_trained_with(dataset, tmp_path):
+def test_a_trained_bundle_lists_the_prompts_and_the_start_pose_it_was_trained_with(dataset, tmp_path):
     from export.exporter import export_bundle
 
     train(dataset, None, tmp_path / "i.pt", TrainConfig(preset="tiny", routing="implicit", steps=1, batch_size=2))
     want = {"press_button": PROMPTS["press_button"], "pick_box": PROMPTS["pick_box"]}
-    assert load_checkpoint(tmp_path / "i.pt").extra["task_prompts"] == want
+    extra = load_checkpoint(tmp_path / "i.pt").extra
+    assert extra["task_prompts"] == want
+    # where the demonstrations start: the mean of every episode's first state (run --robot approaches it first)
+    first_states = np.mean([ep.state[0] for _, ep in DemoDataset(dataset).iter_episodes()], axis=0)
+    assert np.abs(first_states).max() > 0 and np.allclose(extra["start_pose"], first_states, atol=1e-6)
     export_bundle(tmp_path / "i.pt", tmp_path / "bundle", steps=1, parity_count=1)
-    assert read_manifest(tmp_path / "bundle").task_prompts == want  # what run --sim and eval will send
+    manifest = read_manifest(tmp_path / "bundle")
+    assert manifest.task_prompts == want  # what run --sim and eval will send
+    assert np.allclose(manifest.start_pose, first_states, atol=1e-6)
     validate(json.loads((tmp_path / "bundle" / "manifest.json").read_text()))
 
 

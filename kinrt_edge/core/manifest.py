@@ -20,6 +20,7 @@ import dataclasses
 import datetime as dt
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,8 +66,12 @@ REQUIRED = (
 )
 # Keys a manifest may lack: a bundle exported before the key existed. Absent reads as None, which says "unknown", not a
 # guessed value, so the format version stays (and an older kinrt-edge still reads a newer bundle).
-OPTIONAL = ("task_prompts", "rtc")
+OPTIONAL = ("task_prompts", "rtc", "units", "start_pose")
 RTC_METHODS = ("prefix_conditioning", "inpainting")  # trained with training-time RTC, or inpainted in the graph
+# The units of state and actions (kinrt_edge/runtime/units.py converts at the robot's boundary): "rad", the robot's own
+# (arm joints in radians, grippers in metres of finger travel; absent reads as it: every older bundle), or "deg" (the
+# DIYRobot's recordings: arm joints in degrees, grippers as motor angle in degrees).
+UNITS = ("rad", "deg")
 
 
 @dataclass(frozen=True)
@@ -100,6 +105,11 @@ class Manifest:
     # every expert in one graph (an `expert` input picks one) reading the same weights, so one session holds the
     # shared weights once; None: a bundle without it (older, or a dense model), run one session per expert graph
     merged_experts: GraphSpec | None = None
+    # of state, actions and their norm stats: one of UNITS; None: a bundle exported before units were recorded (rad)
+    units: str | None = None
+    # the mean first state of the demonstrations (robot dim, in ``units``): where `run --robot` brings the arms before
+    # an episode; None: unknown (an imported checkpoint), the URDF home pose is used (kinrt_edge/robot/approach.py)
+    start_pose: tuple[float, ...] | None = None
     created: str = ""
     files: dict[str, FileEntry] = field(default_factory=dict)  # filled in by write_manifest
     root: Path | None = field(default=None, compare=False)  # the folder it was read from (not serialized)
@@ -131,9 +141,14 @@ class Manifest:
             raise BundleError("this manifest was not read from a bundle folder")
         return self.root / name
 
+    @property
+    def state_units(self) -> str:
+        """The units the policy takes its state and gives its actions in: ``units``, or rad for an older bundle."""
+        return self.units or "rad"
+
     def contract_digest(self) -> str:
         return contract_digest(
-            self.config, self.steps, self.joint_names, self.delta_mask, self.state_stats, self.action_stats, self.tokenizer, self.rtc
+            self.config, self.steps, self.joint_names, self.delta_mask, self.state_stats, self.action_stats, self.tokenizer, self.rtc, self.state_units
         )
 
     def transform(self) -> ObservationTransform:
@@ -170,6 +185,8 @@ class Manifest:
             "task_prompts": self.task_prompts,
             # left out when absent: a bundle from before real-time chunking reads and writes as it was
             **({} if self.rtc is None else {"rtc": self.rtc}),
+            **({} if self.units is None else {"units": self.units}),  # absent stays absent, as rtc
+            **({} if self.start_pose is None else {"start_pose": list(self.start_pose)}),
             "files": {name: dataclasses.asdict(entry) for name, entry in sorted(self.files.items())},
         }
 
@@ -214,6 +231,8 @@ class Manifest:
                 task_prompts=_task_prompts(data.get("task_prompts")),
                 rtc=None if data.get("rtc") is None else {"method": str(data["rtc"]["method"]), "max_delay": int(data["rtc"]["max_delay"])},
                 merged_experts=None if graphs.get("merged_experts") is None else _graph(graphs["merged_experts"]),
+                units=data.get("units"),
+                start_pose=_start_pose(data.get("start_pose")),
                 created=str(data["created"]),
                 files={_bare(name): FileEntry(str(e["sha256"]), int(e["bytes"])) for name, e in data["files"].items()},
                 root=root,
@@ -267,6 +286,10 @@ class Manifest:
                 )
         elif tok.vocab_size != cfg.vocab_size:
             problems.append(f"tokenizer vocabulary {tok.vocab_size} != config.vocab_size {cfg.vocab_size}")
+        if self.units is not None and self.units not in UNITS:
+            problems.append(f"units {self.units!r} is not one of {', '.join(UNITS)}")
+        if self.start_pose is not None and len(self.start_pose) != self.robot_dim:
+            problems.append(f"start_pose has {len(self.start_pose)} values, not one per joint ({self.robot_dim})")
         if self.quantization is not None and self.quantization not in QUANTIZATIONS:
             problems.append(f"unknown quantization {self.quantization!r}")
         # a listed prompt the model cannot take would fail on the first chunk of that task's episode
@@ -324,9 +347,11 @@ def contract_digest(
     action_stats: NormStats,
     tokenizer: Tokenizer | PaliGemmaTokenizer,
     rtc: dict | None = None,
+    units: str = "rad",
 ) -> str:
     """sha256 of what the graphs were exported for: config, steps, joint order, delta mask, norm stats, tokenizer
-    (and the real-time chunking the expert graphs do, for bundles since: absent before, so their digests stay).
+    (and the real-time chunking the expert graphs do, for bundles since: absent before, so their digests stay; and the
+    units when not radians, so a rad bundle's digest is what it was and no edit turns its statistics into degrees).
 
     The export writes it into the prefix graph's metadata (under CONTRACT_KEY), and the graph files are hashed in the
     manifest, so a manifest edited after export (cameras swapped, a rate or a statistic changed) no longer matches
@@ -342,6 +367,8 @@ def contract_digest(
     }
     if rtc is not None:
         body["rtc"] = dict(rtc)
+    if units != "rad":
+        body["units"] = str(units)
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 
@@ -371,6 +398,15 @@ def _task_prompts(value) -> dict[str, str] | None:
     if not isinstance(value, dict) or not all(isinstance(k, str) and k and isinstance(v, str) and v.strip() for k, v in value.items()):
         raise ValueError("task_prompts must be null or an object of task name -> non-empty prompt text")
     return dict(value)
+
+
+def _start_pose(value) -> tuple[float, ...] | None:
+    if value is None:
+        return None
+    ok = isinstance(value, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in value)
+    if not ok:
+        raise ValueError("start_pose must be null or a list of finite numbers, one per joint")
+    return tuple(float(x) for x in value)
 
 
 def _tensor(d: dict) -> TensorSpec:

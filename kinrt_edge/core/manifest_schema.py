@@ -1,6 +1,6 @@
 """The JSON Schema of `manifest.json` (format version 2). The tests validate every exported and quantized bundle
-against it; `Manifest.from_dict` is the runtime's own check (the edge install has no jsonschema). `task_prompts`
-(manifest.OPTIONAL) is not required: bundles exported before it lack it."""
+against it; `Manifest.from_dict` is the runtime's own check (the edge install has no jsonschema). `task_prompts`, `rtc`,
+`units` and `start_pose` (manifest.OPTIONAL) are not required: bundles exported before them lack them."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from kinrt_edge.core.graph_io import (
     PREFIX_OUTPUTS,
     STATE_INPUT,
 )
-from kinrt_edge.core.manifest import FORMAT_VERSION, KIND, QUANTIZATIONS, REQUIRED, RTC_METHODS
+from kinrt_edge.core.manifest import FORMAT_VERSION, KIND, QUANTIZATIONS, REQUIRED, RTC_METHODS, UNITS
 from kinrt_edge.core.paligemma_tokenizer import FORMATS as PALIGEMMA_FORMATS
 from kinrt_edge.core.paligemma_tokenizer import TYPE as PALIGEMMA_TYPE
 from kinrt_edge.core.tokenizer import TYPE as WORD_TYPE
@@ -146,6 +146,10 @@ SCHEMA = {
             "additionalProperties": False,
             "properties": {"method": {"enum": list(RTC_METHODS)}, "max_delay": {"type": "integer", "minimum": 0}},
         },
+        # of state, actions and their norm stats; absent: rad (kinrt_edge/runtime/units.py)
+        "units": {"enum": list(UNITS)},
+        # the demonstrations' mean first state, in `units`: where run --robot brings the arms first
+        "start_pose": {"type": ["array", "null"], "items": {"type": "number"}},
         "files": {
             "type": "object",
             "minProperties": 1,

@@ -22,14 +22,15 @@ DIYRobot's recorder writes absolute degrees); ``deg`` and ``rad`` force it.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from kinrt_edge.core.joints import CAMERA_ALIASES, CAMERA_NAMES, NUM_JOINTS
+from firmware_bridge.motor_table import MotorTable
+from kinrt_edge.core.joints import CAMERA_ALIASES, CAMERA_NAMES, JOINT_NAMES, NUM_JOINTS
 from kinrt_edge.data.dataset import DatasetError
+from kinrt_edge.runtime.units import UnitConversion
 
 INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"
@@ -66,8 +67,13 @@ class ResolvedKeys:
     cameras: dict[str, str]  # policy camera -> dataset key
     state: str
     action: str
-    scale: float  # dataset unit -> radians
     units: str  # what the dataset's vectors were read as: deg or rad
+    # dataset units <-> the robot's (kinrt_edge/runtime/units.py): degrees, each gripper's motor angle through the
+    # shipped motor table's gripper scale (the DIYRobot's recorder writes the gripper motor's angle, not travel)
+    conversion: UnitConversion
+
+    def to_robot(self, x: np.ndarray) -> np.ndarray:
+        return self.conversion.to_robot(x)
 
 
 def parse_camera_map(specs: list[str] | None) -> dict[str, str]:
@@ -159,8 +165,8 @@ def resolve_keys(info: dict, keys: LeRobotKeys, root: Path) -> ResolvedKeys:
         cameras={c: mapping[c] for c in CAMERA_NAMES},
         state=keys.state,
         action=keys.action,
-        scale=math.pi / 180.0 if units == "deg" else 1.0,
         units=units,
+        conversion=UnitConversion.for_table(units, JOINT_NAMES, MotorTable.default()),
     )
 
 
@@ -171,8 +177,16 @@ def to_policy_stats(stats: dict, keys: ResolvedKeys) -> dict[str, dict[str, np.n
         entry = stats.get(key)
         if not entry:
             continue
-        # mean, quantiles and extremes scale with the unit; so does std (a spread), never shifted
-        converted = {k: np.asarray(v, dtype=np.float64).reshape(-1) * keys.scale for k, v in entry.items() if k != "count"}
+        # mean, quantiles and extremes convert as values; std (a spread) only scales, never shifted
+        factor = keys.conversion.factor
+        converted = {
+            k: (np.asarray(v, dtype=np.float64).reshape(-1) / np.abs(factor) if k == "std" else keys.to_robot(np.asarray(v, np.float64).reshape(-1)))
+            for k, v in entry.items()
+            if k != "count" and np.asarray(v).size == NUM_JOINTS
+        }
+        for low, high in (("min", "max"), ("q01", "q99")):  # a mirrored joint swaps its ends
+            if low in converted and high in converted:
+                converted[low], converted[high] = np.minimum(converted[low], converted[high]), np.maximum(converted[low], converted[high])
         if all(v.shape == (NUM_JOINTS,) for v in converted.values()) and {"mean", "std"} <= set(converted):
             out[name] = {k: v.astype(np.float32) for k, v in converted.items()}
     return out

@@ -174,8 +174,8 @@ class LeRobotDemoDataset(DemoDataset):
                 f"{self.root / location['data']} holds {len(order)} frames of episode {info.index}, the metadata lists "
                 f"{info.num_frames}; the dataset is inconsistent"
             )
-        state = _vectors(rows, self.keys.state, self.root / location["data"])[order] * self.keys.scale
-        actions = _vectors(rows, self.keys.action, self.root / location["data"])[order] * self.keys.scale
+        state = self.keys.to_robot(_vectors(rows, self.keys.state, self.root / location["data"])[order])
+        actions = self.keys.to_robot(_vectors(rows, self.keys.action, self.root / location["data"])[order])
         if self.keys.units == "rad" and np.abs(state).max(initial=0.0) > MAX_RADIANS:
             raise DatasetError(
                 f"{self.root}: episode {info.index}'s {self.keys.state!r} reaches {np.abs(state).max():.1f}, too far for radians; "

@@ -28,10 +28,11 @@ from rich.markup import escape
 from rich.table import Table
 
 from firmware_bridge.bus import MotorBus
-from firmware_bridge.calibration import MIN_RANGE_RAD, Calibration, calibrate, calibrated_motors
+from firmware_bridge.calibration import FORMAT, MIN_RANGE_RAD, Calibration, calibrate, calibrated_motors
 from firmware_bridge.errors import CalibrationError
 from firmware_bridge.motor_table import MotorTable
 from firmware_bridge.virtual_operator import VirtualOperator
+from kinrt_edge.core.outputs import check_output, read_toml
 from kinrt_edge.robot.calibration_store import default_calibration_path, robot_table_path
 from kinrt_edge.robot.can_robot import VIRTUAL, start_virtual_robot
 from kinrt_edge.robot.run import load_robot_table
@@ -57,6 +58,9 @@ def run_calibration(options: CalibrateOptions, console: Console | None = None) -
     console = console or Console(stderr=True)
     table = load_robot_table(robot_table_path(options.robot, options.motors), options.channels)
     output = options.output or default_calibration_path(table)
+    # Recalibrating replaces the old calibration (no --force: the default place is reused every time); anything
+    # else there, the motor table first of all, is refused before a motor is read.
+    check_output(output, "a calibration file", is_calibration, force=True, command="kinrt-edge calibrate")
     firmware = operator = bus = None
     try:
         if options.robot == VIRTUAL:
@@ -84,6 +88,13 @@ def run_calibration(options: CalibrateOptions, console: Console | None = None) -
         f"\nwrote {escape(str(output))}: run with kinrt-edge run --robot {escape(options.robot)}{escape(motors)} --calibration {escape(str(output))}"
     )
     return output, calibration
+
+
+def is_calibration(path: Path) -> bool:
+    """Whether ``path`` holds a calibration (its top-level fields), even one that no longer passes its checks: a
+    hand-edited calibration may still be replaced by a new recording."""
+    data = read_toml(path)
+    return data is not None and data.get("format") == FORMAT and isinstance(data.get("joint"), list) and "table" in data
 
 
 def record_rest(bus: MotorBus, table: MotorTable, seconds: float, source: str = "the recording") -> dict[str, float]:

@@ -3,7 +3,8 @@
 ``--robot diyrobot`` names the real DIYRobot: the shipped ``firmware_bridge/diyrobot.toml`` (unless
 ``--motors``), its channels (unless ``--channel``) and its calibration. A table's calibration is
 ``--calibration FILE``, else ``$KINRT_EDGE_CALIBRATION_DIR/<table stem>.toml``, else
-``~/.config/kinrt-edge/calibration/<table stem>.toml``.
+``~/.config/kinrt-edge/calibration/<table stem>.toml``. The calibration found is checked against itself
+and the table (``firmware_bridge.calibration``) and its limits against the URDF's, before anything opens.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from pathlib import Path
 from firmware_bridge.calibration import Calibration, check_matches
 from firmware_bridge.motor_table import MotorTable
 from kinrt_edge.core.errors import ConfigError
+from kinrt_edge.core.joints import GRIPPER_INDICES
+from kinrt_edge.safety.robot_model import RobotModel, load_robot_model
 
 DIYROBOT = "diyrobot"
 CALIBRATION_DIR_ENV = "KINRT_EDGE_CALIBRATION_DIR"
@@ -52,6 +55,25 @@ def resolve_calibration(table: MotorTable, robot: str, path: Path | None, *, dry
             f"{table.source} needs a calibration before its motors may be enabled (its zero offsets are placeholders) and "
             f"there is none at {chosen}: {how_to_calibrate(table, robot, chosen)} (or try --dry-run, which enables nothing)"
         )
-    calibration = Calibration.read(chosen)
+    calibration = Calibration.read(chosen)  # refuses a file that contradicts its own readings
     check_matches(table, calibration)
+    check_inside_urdf(calibration)
     return calibration
+
+
+def check_inside_urdf(calibration: Calibration, model: RobotModel | None = None) -> None:
+    """Refuse calibrated limits past the URDF's: the bridge knows no URDF, so the robot side checks (as for a table)."""
+    model = model or load_robot_model()
+    index = {name: i for i, name in enumerate(model.joint_names)}
+    for j in calibration.joints:
+        i = index.get(j.joint)
+        if i is None:  # not an arm joint (the table check names one the URDF lacks)
+            continue
+        unit = "m" if i in GRIPPER_INDICES else "rad"
+        lo, hi = float(model.lower[i]), float(model.upper[i])
+        for field, value in (("lower", j.lower), ("upper", j.upper)):
+            if not lo <= value <= hi:
+                raise ConfigError(
+                    f"{calibration.source}: {j.joint}.{field}: {value:g} {unit} lies outside the URDF's [{lo!r}, {hi!r}] {unit} "
+                    f"({model.urdf_path.name}): a calibration may only narrow the robot's limits; make a new one with kinrt-edge calibrate"
+                )

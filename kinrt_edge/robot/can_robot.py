@@ -20,7 +20,7 @@ import dataclasses
 import itertools
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +39,7 @@ from kinrt_edge.robot.motor_limits import load_motor_table
 VIRTUAL = "virtual"
 VIRTUAL_CHANNEL = "kinrt-virtual-robot"
 _virtual_robots = itertools.count()  # each virtual robot gets its own channel
+TRACE_STEPS = 72_000  # an hour at 20 Hz
 
 
 def start_virtual_robot(table: MotorTable) -> VirtualRobot:
@@ -77,6 +78,8 @@ class CanRobot:
         self._close_reason = "shutdown"
         settings = bus.settings
         self._longest_cycle_s = settings.park_timeout_s + settings.damping_s + 10 * bus.reply_timeout_s + 5.0
+        # What went out and what was measured then, for the episode's trace (bounded: a long run keeps its newest hour).
+        self._trace: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=TRACE_STEPS)
         self._cv = threading.Condition()
         self._thread = threading.Thread(target=self._control, name="can-robot-control", daemon=True)
         self._thread.start()
@@ -171,6 +174,18 @@ class CanRobot:
                 if not self._cv.wait(timeout=max(0.0, deadline - time.monotonic())):
                     raise BridgeError("the robot's control thread stopped answering")
         self._raise_if_stopped()
+        with self._cv:
+            self._trace.append((targets, self._state.positions[self._policy]))
+
+    def take_trace(self) -> dict[str, np.ndarray]:
+        """The (n, 14) targets sent since the last call and the (n, 14) positions measured as each went out."""
+        with self._cv:
+            trace, self._trace = list(self._trace), deque(maxlen=TRACE_STEPS)
+        empty = np.empty((0, len(JOINT_NAMES)))
+        return {
+            "targets": np.array([t for t, _ in trace]) if trace else empty,
+            "measured": np.array([q for _, q in trace]) if trace else empty,
+        }
 
     def close(self, reason: str = "shutdown") -> None:
         """Stop the control thread (it parks, or damps after a fault, then disables), then the cameras."""

@@ -22,21 +22,25 @@ import numpy as np
 from rich.console import Console
 from rich.markup import escape
 
+from firmware_bridge.calibration import apply_calibration
 from firmware_bridge.errors import MotorTableError
 from firmware_bridge.motor_table import MotorTable
 from kinrt_edge.core import tasks
 from kinrt_edge.core.errors import ConfigError
-from kinrt_edge.core.fsio import write_json
-from kinrt_edge.core.joints import CAMERA_ALIASES
+from kinrt_edge.core.fsio import atomic_write, write_json
+from kinrt_edge.core.joints import CAMERA_ALIASES, JOINT_NAMES
 from kinrt_edge.core.manifest import read_manifest
 from kinrt_edge.core.text import shorten
+from kinrt_edge.robot.approach import SETTLE_S, check_goal, load_start_pose, plan_approach, run_approach
 from kinrt_edge.robot.calibration_store import resolve_calibration, robot_table_path
 from kinrt_edge.robot.can_robot import CanRobot
+from kinrt_edge.robot.control_rate import resolve_control_hz
 from kinrt_edge.robot.motor_limits import load_motor_table
 from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.executor import CROSSFADE_STEPS, ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.runtime.remote_policy import RemotePolicy
+from kinrt_edge.runtime.units import UnitConversion, with_robot_units
 from kinrt_edge.safety import SafetyLayer
 
 DEFAULT_MAX_STEPS = 400
@@ -49,7 +53,7 @@ class RobotRunOptions:
     episodes: int = 1
     seed: int = 0
     max_steps: int | None = None
-    control_hz: float | None = None  # default: the bundle's rate
+    control_hz: float | None = None  # --control-hz: must equal the table's [bus] control_hz (control_rate.py); None: the table's
     actions_per_chunk: int = 25
     lead_steps: int = 2  # the inference delay planned for, in ticks (sim: imposed; robot: the start of a measured estimate)
     rtc: bool | None = None  # commit the actions run during the delay (None: if the model was trained for it)
@@ -66,6 +70,8 @@ class RobotRunOptions:
     out_dir: Path = Path("runs")
     policy: str | None = None  # ws://HOST:PORT: inference on a policy server (kinrt-edge serve, openpi's); None: the bundle here
     policy_timeout_s: float = 2.0  # a remote answer later than this stops and parks the robot
+    start_pose: str = "bundle"  # where the approach takes the arms before each episode: bundle, rest or a JSON file
+    max_rejected_chunks: int | None = 3  # rejected chunks in a row that end an episode (None: never)
 
 
 def parse_cameras(specs: list[str] | None) -> dict[str, str]:
@@ -151,16 +157,26 @@ def run_robot(bundle: Path | None, options: RobotRunOptions, console: Console | 
     # The table and its calibration first: a robot that may not be enabled is refused before the policy loads.
     table = load_robot_table(robot_table_path(options.robot, options.motors), options.channels)  # checked against the URDF
     calibration = resolve_calibration(table, options.robot, options.calibration, dry_run=options.dry_run)
+    # the table as the robot runs it: a calibration's gripper scale and zero map a degree bundle's motor angles
+    robot_table = table if calibration is None else apply_calibration(table, calibration)
     if options.policy is None:
         bundle_dir = resolve_bundle(bundle)
         policy = Policy.load(bundle_dir, threads=options.threads)
         check_prompt_fits(prompt, policy)
+        policy = with_robot_units(policy, robot_table)  # a bundle trained in degrees takes and returns robot units here
     else:
         bundle_dir = None if bundle is None else resolve_bundle(bundle)
-        policy = open_remote_policy(options, prompt, None if bundle_dir is None else read_manifest(bundle_dir))
+        policy = open_remote_policy(options, prompt, None if bundle_dir is None else read_manifest(bundle_dir), robot_table)
     manifest = policy.manifest
-    control_hz = float(options.control_hz or manifest.control_hz)
-    safety = SafetyLayer(control_hz)
+    remote = options.policy is not None and policy.ours  # the rate a server's metadata says, else a bundle's here
+    source = f"the policy server {options.policy}" if remote else f"the bundle {bundle_dir}"
+    try:  # the robot's own rate and start pose; a policy that disagrees is refused before anything opens
+        control_hz = resolve_control_hz(table, options.control_hz, manifest.control_hz, source, remote=remote)
+        safety = SafetyLayer(control_hz)
+        start_pose = resolve_start_pose(options.start_pose, manifest, robot_table, safety)
+    except BaseException:
+        _close_policy(policy)
+        raise
     max_steps = options.max_steps or DEFAULT_MAX_STEPS
     mode = "dry run, motors stay disabled" if options.dry_run else "motors enabled"
     console.print(f"robot {escape(options.robot)}: opening ({mode}) at {control_hz:g} Hz")  # a channel name may hold [brackets]
@@ -180,15 +196,16 @@ def run_robot(bundle: Path | None, options: RobotRunOptions, console: Console | 
         _close_policy(policy)
         raise
     try:
-        return _run_episodes(policy, robot, safety, bundle_dir, prompt, table, control_hz, max_steps, options, console)
+        return _run_episodes(policy, robot, safety, start_pose, bundle_dir, prompt, table, control_hz, max_steps, options, console)
     finally:
         _close_policy(policy)
 
 
-def open_remote_policy(options: RobotRunOptions, prompt: str, bundle_manifest) -> RemotePolicy:
+def open_remote_policy(options: RobotRunOptions, prompt: str, bundle_manifest, table: MotorTable) -> RemotePolicy:
     """Connect to the policy server and run one inference on a blank observation, so that an unreachable server, a
-    policy that does not fit or a prompt it refuses is found before the robot opens, not with the motors enabled."""
-    policy = RemotePolicy(options.policy, options.policy_timeout_s, bundle_manifest)
+    policy that does not fit or a prompt it refuses is found before the robot opens, not with the motors enabled.
+    ``table``: the robot's (calibrated) table, whose gripper scale converts a server's degrees."""
+    policy = RemotePolicy(options.policy, options.policy_timeout_s, bundle_manifest, table=table)
     try:
         m = policy.manifest
         blank = {name: np.zeros((m.image_size, m.image_size, 3), np.uint8) for name in m.camera_names}
@@ -205,7 +222,37 @@ def _close_policy(policy) -> None:
         close()
 
 
-def _run_episodes(policy, robot, safety, bundle_dir, prompt, table, control_hz, max_steps, options, console) -> list[dict]:
+def resolve_start_pose(spec: str, manifest, table: MotorTable, safety: SafetyLayer) -> tuple[np.ndarray, str]:
+    """``--start-pose`` as (14,) joint positions and what they are, checked against the limits and collisions.
+    A bundle's pose is in its units (a remote policy's manifest records none: the URDF home pose)."""
+    recorded = getattr(manifest, "start_pose", None)
+    if recorded is not None:
+        recorded = UnitConversion.for_table(manifest.state_units, manifest.joint_names, table).to_robot(np.asarray(recorded))
+    goal, what = load_start_pose(spec, recorded, table_rest_pose(table), safety.robot.home)
+    check_goal(goal, safety, what)
+    return goal, what
+
+
+def table_rest_pose(table: MotorTable) -> np.ndarray:
+    """The table's rest pose of the policy's joints, (14,) in JOINT_NAMES order (joint units)."""
+    rest = {m.joint: m.rest for m in table.motors if m.role == "joint"}
+    return np.array([rest[name] for name in JOINT_NAMES], float)
+
+
+def _approach(robot, goal: np.ndarray, what: str, safety: SafetyLayer, dry_run: bool, console: Console, settle: bool = True) -> dict:
+    """Bring the arms from where they are measured to ``goal`` (a dry run only prints the plan); its summary.
+    ``settle``: hold until measured there (the start pose); the way back to rest ends in the bridge's own parking."""
+    plan = plan_approach(robot.read_state(), goal, safety, what)
+    peak = plan.peak_speed / safety.robot.velocity
+    console.print(escape(plan.describe(safety.robot.velocity) if dry_run else plan.describe().splitlines()[0]))
+    summary = {"to": what, "steps": len(plan.targets), "seconds": round(plan.duration_s, 3), "peak_speed_share": round(float(peak.max()), 4)}
+    if not dry_run:
+        reached = run_approach(robot, plan, safety, settle_s=SETTLE_S if settle else None)
+        summary["reached_error"] = round(float(np.abs(reached - goal).max()), 5)
+    return summary
+
+
+def _run_episodes(policy, robot, safety, start_pose, bundle_dir, prompt, table, control_hz, max_steps, options, console) -> list[dict]:
     summaries: list[dict] = []
     run_summary = {
         "bundle": None if bundle_dir is None else str(bundle_dir),
@@ -232,22 +279,30 @@ def _run_episodes(policy, robot, safety, bundle_dir, prompt, table, control_hz, 
             rtc=options.rtc,
             synchronous=options.synchronous,
             crossfade_steps=options.crossfade_steps,
+            max_rejected_chunks=options.max_rejected_chunks,
             realtime=True,
         ) as executor:
             for episode in range(options.episodes):
                 seed = options.seed + episode
+                robot.take_trace()  # what went out before this episode's approach is not its own
+                approach = _approach(robot, *start_pose, safety, options.dry_run, console)
+                approach_trace = robot.take_trace()
                 stats = executor.run_episode(prompt, max_steps, seed=seed)
+                _write_trace(options.out_dir / f"robot_episode{episode}.npz", approach_trace, robot.take_trace())
                 summary = {
                     "robot": options.robot,
                     "prompt": prompt,
                     "episode": episode,
                     "seed": seed,
+                    "approach": approach,
                     **stats.summary(),
                     "bridge": robot.summary(),
                 }
                 write_json(options.out_dir / f"robot_episode{episode}.json", summary)
                 summaries.append(summary)
                 _print_episode(summary, console)
+        # Back to rest along a checked path; on any other ending the bridge parks (robot.close) as before.
+        run_summary["return"] = _approach(robot, table_rest_pose(robot.bus.table), "rest pose", safety, options.dry_run, console, settle=False)
     except BaseException as err:
         run_summary["stopped_by"] = "interrupted (Ctrl-C)" if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
         raise
@@ -261,6 +316,12 @@ def _run_episodes(policy, robot, safety, bundle_dir, prompt, table, control_hz, 
     return summaries
 
 
+def _write_trace(path: Path, approach: dict[str, np.ndarray], episode: dict[str, np.ndarray]) -> None:
+    """Every target sent and the pose measured with it, (n, 14) in JOINT_NAMES order: the approach, then the policy."""
+    arrays = {f"approach_{k}": v for k, v in approach.items()} | episode | {"joint_names": np.array(JOINT_NAMES)}
+    atomic_write(path, lambda f: np.savez(f, **arrays))
+
+
 def _print_episode(summary: dict, console: Console) -> None:
     bridge = summary["bridge"]
     infer = summary["latency_ms"].get("infer") or {}
@@ -270,3 +331,5 @@ def _print_episode(summary: dict, console: Console) -> None:
         f"{sum(summary['interventions'].values())} safety interventions, {sum(bridge['bridge_limited'].values())} bridge limits, "
         f"infer p50 {infer.get('p50', float('nan')):.1f} ms, jitter p99 {jitter.get('p99', float('nan')):.1f} ms"
     )
+    if summary.get("stopped_by"):
+        console.print(f"[yellow]episode {summary['episode']} ended early:[/] {escape(summary['stopped_by'])}")

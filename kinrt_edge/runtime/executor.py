@@ -89,6 +89,7 @@ class SafetyResult(Protocol):
     targets: np.ndarray  # (n, D) safe to send, in order
     rejected: bool  # nothing safe was found: the chunk holds the current pose
     elapsed_ms: float
+    interventions: list  # what the layer changed; a rejection's last one says why (``.detail``)
 
     def counts(self) -> dict[str, int]:
         """Interventions by reason."""
@@ -160,6 +161,8 @@ class EpisodeStats:
     steps: int = 0
     chunks: int = 0
     rejected_chunks: int = 0
+    rejected_in_row: int = 0  # consecutive rejected chunks, up to the last one started
+    stopped_by: str | None = None  # why the episode ended before max_steps (None: it ran them, or stop_when said so)
     late_switches: int = 0  # chunk switches that waited past their tick
     late_steps: int = 0  # ticks run on the previous chunk's tail while the policy was late
     starved_steps: int = 0  # ticks that held the last target: no action left at all
@@ -189,6 +192,7 @@ class EpisodeStats:
             "steps": self.steps,
             "chunks": self.chunks,
             "rejected_chunks": self.rejected_chunks,
+            "stopped_by": self.stopped_by,
             "late_switches": self.late_switches,
             "late_steps": self.late_steps,
             "starved_steps": self.starved_steps,
@@ -271,6 +275,7 @@ class ChunkExecutor:
         synchronous: bool = False,
         adapt_lead: bool | None = None,
         crossfade_steps: int = 0,
+        max_rejected_chunks: int | None = 3,
     ):
         check_policy_fits(policy.manifest, robot, control_hz, actions_per_chunk, lead_steps)
         if abs(safety.dt * control_hz - 1.0) > 1e-9:
@@ -292,6 +297,9 @@ class ChunkExecutor:
             raise ValueError(f"crossfade_steps must be >= 0 (0: switch at once), got {crossfade_steps}")
         self.crossfade_steps = 0 if synchronous else min(int(crossfade_steps), actions_per_chunk)  # done by the next switch
         self.adapt_lead = realtime and not synchronous if adapt_lead is None else adapt_lead
+        if max_rejected_chunks is not None and not (isinstance(max_rejected_chunks, int) and max_rejected_chunks >= 1):
+            raise ValueError(f"max_rejected_chunks must be a whole number >= 1 (None: never stop), got {max_rejected_chunks!r}")
+        self.max_rejected_chunks = max_rejected_chunks
         self._latencies_ms: list[float] = []
         self._cameras = tuple(policy.manifest.camera_names)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-policy")
@@ -360,6 +368,8 @@ class ChunkExecutor:
         last_sent, last_step = state.copy(), np.zeros_like(state)  # at rest at the measured pose
         plan = self._plan(images, state, prompt, chunk_seed(0), 0, last_sent, last_step / self.dt)
         self._start_chunk(plan, last_sent, stats)
+        if self._stop_for_rejections(plan, stats):
+            return stats
         index = 0  # next safe target of ``plan`` to send
         switch_at = min(self.actions_per_chunk, len(plan.safe.targets))  # where the next chunk takes over
         pending: tuple[Future, int, int] | None = None  # (worker result, tick observed, offset it was checked at)
@@ -379,6 +389,8 @@ class ChunkExecutor:
                     if new is not None:
                         plan, index = new, 0
                         self._start_chunk(plan, last_sent, stats)
+                        if self._stop_for_rejections(plan, stats):
+                            break  # the rejected chunk holds the pose; the owner parks the robot
                         switch_at = min(self.actions_per_chunk, len(plan.safe.targets))
                 elif self.synchronous:
                     stats.waited_steps += 1
@@ -410,6 +422,15 @@ class ChunkExecutor:
         if pending is not None:
             pending[0].result()  # let the worker finish before the next episode resets the robot
         return stats
+
+    def _stop_for_rejections(self, plan: _Plan, stats: EpisodeStats) -> bool:
+        """After ``max_rejected_chunks`` rejected chunks in a row, end the episode with the safety layer's reason
+        rather than hold still for ever."""
+        if self.max_rejected_chunks is None or stats.rejected_in_row < self.max_rejected_chunks:
+            return False
+        why = plan.safe.interventions[-1].detail if plan.safe.interventions else "no reason given"
+        stats.stopped_by = f"{stats.rejected_in_row} chunks in a row rejected by the safety layer; the last: {why}"
+        return True
 
     def _raise_if_failed(self, pending) -> None:
         """Stop at this tick, before another target is sent, when the next chunk cannot come: its inference failed, or
@@ -466,6 +487,7 @@ class ChunkExecutor:
         for stage, ms in plan.timings_ms.items():
             stats.add_timing(stage, ms)
         stats.rejected_chunks += int(plan.safe.rejected)
+        stats.rejected_in_row = stats.rejected_in_row + 1 if plan.safe.rejected else 0
         stats.interventions.update(plan.safe.counts())
         policy = np.abs(plan.policy_raw[plan.offset] - last_sent)
         requested = np.abs(plan.raw[plan.offset] - last_sent)

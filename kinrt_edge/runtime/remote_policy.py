@@ -9,7 +9,9 @@ The manifest comes from the server's metadata; a plain openpi server sends none,
 given (its horizon, control rate, image size, cameras). Images go as openpi's ALOHA clients send them (the DIYRobot's
 camera names, uint8 CHW). A link that drops or an answer later than ``timeout_s`` makes the policy unusable:
 ``infer`` raises ``RemotePolicyError`` and so does ``failure()``, which the executor checks every tick, so the robot
-is stopped and parked rather than run on.
+is stopped and parked rather than run on. Every field the server sends, in its metadata and in each reply, is checked
+(``remote_checks``) before it is used: a wrong one is one ConfigError, before the robot opens when the server sends it
+on connect or in its first reply, and it stops the robot like a dropped link when it comes later.
 """
 
 from __future__ import annotations
@@ -22,9 +24,12 @@ import websockets
 from websockets.protocol import State
 from websockets.sync.client import connect
 
-from kinrt_edge.core.errors import KinRTError, ObservationError, RemotePolicyError
+from firmware_bridge.motor_table import MotorTable
+from kinrt_edge.core.errors import ConfigError, KinRTError, ObservationError, RemotePolicyError
 from kinrt_edge.core.joints import CAMERA_ALIASES
 from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
+from kinrt_edge.runtime.remote_checks import checked_metadata, checked_reply
+from kinrt_edge.runtime.units import UnitConversion
 
 SLOT_TO_ALIAS = {slot: alias for alias, slot in CAMERA_ALIASES.items()}
 MAX_REPLY_BYTES = 64 << 20
@@ -52,17 +57,13 @@ class RemoteManifest:
     def from_metadata(cls, metadata: dict, url: str) -> RemoteManifest:
         missing = [k for k in METADATA_KEYS if k not in metadata]
         if missing:
-            raise RemotePolicyError(f"the policy server at {url} sent metadata without {missing}; is it kinrt-edge serve of this version?")
-        return cls(
-            joint_names=tuple(metadata["joint_names"]),
-            camera_names=tuple(metadata["camera_names"]),
-            horizon=int(metadata["horizon"]),
-            action_dim=int(metadata["action_dim"]),
-            control_hz=float(metadata["control_hz"]),
-            image_size=int(metadata["image_size"]),
-            rtc=metadata.get("rtc"),
-            task_prompts=metadata.get("task_prompts") or None,
-        )
+            raise ConfigError(
+                f"the policy server at {url} sent metadata without {missing}: expected each of {list(METADATA_KEYS)}; "
+                "is it kinrt-edge serve of this version?"
+            )
+        fields = checked_metadata(metadata, url)
+        del fields["units"]  # the wire's, not the policy's
+        return cls(**fields)
 
     @classmethod
     def from_bundle(cls, manifest) -> RemoteManifest:
@@ -87,11 +88,11 @@ class RemoteOutput:
 
 
 class RemotePolicy:
-    def __init__(self, url: str, timeout_s: float = 2.0, bundle_manifest=None):
+    def __init__(self, url: str, timeout_s: float = 2.0, bundle_manifest=None, table: MotorTable | None = None):
         if not url.startswith(("ws://", "wss://")):
             raise KinRTError(f"--policy {url}: give the server as ws://HOST:PORT (kinrt-edge serve, or an openpi policy server)")
         self.url, self.timeout_s = url, float(timeout_s)
-        self._error: RemotePolicyError | None = None
+        self._error: KinRTError | None = None
         try:
             # keepalive pings notice a link that died without closing (a pulled cable) within a ping period + timeout
             self._ws = connect(
@@ -120,7 +121,11 @@ class RemotePolicy:
         self.metadata = metadata if isinstance(metadata, dict) else {}
         self.ours = self.metadata.get("server") == "kinrt-edge"  # else a plain openpi server: no seeds, no committed actions
         if self.ours:
-            self.manifest = RemoteManifest.from_metadata(self.metadata, url)
+            try:
+                self.manifest = RemoteManifest.from_metadata(self.metadata, url)
+            except KinRTError:
+                self.close()
+                raise
             self.units = str(self.metadata["units"])
         elif bundle_manifest is not None:
             self.manifest, self.units = RemoteManifest.from_bundle(bundle_manifest), "rad"
@@ -131,13 +136,15 @@ class RemotePolicy:
                 "give --bundle with the bundle it serves (for its horizon, control rate, image size and cameras)"
             )
         self.max_delay = int((self.manifest.rtc or {}).get("max_delay", 0)) if self.ours else 0
+        # the wire's units <-> the robot's, a gripper through the robot's table (default: the shipped one), as `serve` does
+        self.wire = UnitConversion.for_table(self.units, self.manifest.joint_names, table or MotorTable.default())
 
     def _fail(self, message: str) -> RemotePolicyError:
         self._error = RemotePolicyError(f"policy server {self.url}: {message}; the robot was stopped")
         self._ws.close()
         return self._error
 
-    def failure(self) -> RemotePolicyError | None:
+    def failure(self) -> KinRTError | None:
         """The error that makes this policy unusable (link dropped, timed out), or None; cheap, checked every tick."""
         if self._error is None and self._ws.state in (State.CLOSING, State.CLOSED):
             why = f"code {self._ws.close_code}" + (f", {self._ws.close_reason}" if self._ws.close_reason else "")
@@ -145,8 +152,7 @@ class RemotePolicy:
         return self._error
 
     def _observation(self, images, prompt, state, seed, committed) -> dict:
-        deg = self.units == "deg"
-        convert = (lambda x: np.rad2deg(np.asarray(x, np.float32)).astype(np.float32)) if deg else (lambda x: np.asarray(x, np.float32))
+        convert = self.wire.to_bundle
         obs = {
             # openpi's ALOHA-style keys: the DIYRobot's camera names, channels first
             "images": {
@@ -187,25 +193,20 @@ class RemotePolicy:
         return self._output(out, round_trip_ms)
 
     def _output(self, out, round_trip_ms: float) -> RemoteOutput:
-        actions = np.asarray(out.get("actions") if isinstance(out, dict) else None, dtype=object)
         try:
-            actions = actions.astype(np.float64)
-        except (TypeError, ValueError):
-            actions = np.zeros(0)
-        dim = self.manifest.robot_dim
-        if actions.ndim != 2 or actions.shape[1] != dim or len(actions) < 1 or not np.isfinite(actions).all():
-            raise self._fail(f"the reply's actions are not a finite (H, {dim}) chunk (got shape {actions.shape})")
-        if self.units == "deg":
-            actions = np.deg2rad(actions)
-        server = out.get("server_timing") or {}
+            actions, expert, probs, server = checked_reply(out, self.manifest, self.url)
+        except ConfigError as err:  # a server that sends garbage once is not trusted with the next chunk either
+            self._error = err
+            self._ws.close()
+            raise
+        actions = self.wire.to_robot(actions)
         timings = {"round_trip": round_trip_ms}
         if "infer_ms" in server:
-            timings["server_infer"] = float(server["infer_ms"])
+            timings["server_infer"] = server["infer_ms"]
         if "queue_ms" in server:
-            timings["server_queue"] = float(server["queue_ms"])
+            timings["server_queue"] = server["queue_ms"]
         timings["total"] = round_trip_ms
-        probs = np.asarray(out.get("router_probs", np.zeros(0)), np.float32)
-        return RemoteOutput(actions, int(out.get("expert", -1)), probs, timings)
+        return RemoteOutput(actions, expert, probs, timings)
 
     def close(self) -> None:
         self._ws.close()

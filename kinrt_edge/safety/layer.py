@@ -10,7 +10,9 @@ Guarantees on what :meth:`SafetyLayer.check` returns, from ``start`` moving at `
 * every change of step no larger than ``a_max * dt^2``, the first one against ``start_velocity * dt``;
 * after every step the joint can still stop inside its limits at ``a_max`` (so the next chunk, which
   the executor starts from these targets, always has a bounded continuation);
-* both end effectors inside the workspace box;
+* both end effectors inside the workspace box, or, for an end effector that starts outside it, never further
+  out than its start along any axis (the box is a goal, not a wall: a robot standing outside it, at its rest
+  pose above the table, may move toward it; holding the start is always inside the check's bounds);
 * no self or table collision closer than ``collision_margin`` (coal).
 
 A final verification proves the position, velocity, acceleration and braking bounds on every result
@@ -173,10 +175,13 @@ class SafetyLayer:
         interventions: list[Intervention] = []
         start_step = self._start_step(velocity, interventions)
         box = self.bounds.box(start)
+        self._set_workspace(start)
         self._note_start_outside(start, interventions)
         if not np.isfinite(chunk).all():
             steps = np.flatnonzero(~np.isfinite(chunk).all(axis=1))
-            result = self._reject(chunk, start, interventions, Reason.NON_FINITE, f"NaN/inf in targets {steps.tolist()}")
+            joints = sorted({JOINT_NAMES[j] for j in np.flatnonzero(~np.isfinite(chunk).all(axis=0))}, key=JOINT_NAMES.index)
+            detail = f"NaN/inf in targets {steps.tolist()} of {', '.join(joints)}"
+            result = self._reject(chunk, start, interventions, Reason.NON_FINITE, detail)
         else:
             result = self._repair(chunk, start, start_step, box, interventions)
         result.elapsed_ms = (time.perf_counter() - t0) * 1e3
@@ -191,10 +196,11 @@ class SafetyLayer:
         return self.bounds.violation(np.asarray(targets, dtype=np.float64), start, step, *self.bounds.box(start))
 
     def is_safe_configuration(self, q: np.ndarray) -> bool:
-        """Inside the margined limits, ee frames in the workspace, no collision."""
+        """Inside the margined limits, ee frames in the (configured, never widened) workspace, no collision."""
         q = np.asarray(q, dtype=np.float64)
         inside = bool(np.all(q >= self.lower - _TOL) and np.all(q <= self.upper + _TOL))
-        return inside and self._target_safe(q)
+        collides, ee = self.collisions.check(q)
+        return inside and not collides and bool(np.all(ee >= self.workspace_low - _TOL) and np.all(ee <= self.workspace_high + _TOL))
 
     def ee_positions(self, q: np.ndarray) -> np.ndarray:
         return self.robot.ee_positions(q, self._data)
@@ -240,24 +246,24 @@ class SafetyLayer:
         if problem:
             return self._reject(chunk, start, interventions, *problem)
         wanted = self._fix_positions(chunk, interventions)
-        if wanted is None:
-            return self._reject(chunk, start, interventions, Reason.REJECTED, "joint limits far exceeded")
+        if isinstance(wanted, str):
+            return self._reject(chunk, start, interventions, Reason.REJECTED, wanted)
         unsafe_from = 0
         if not self.bounds.violation(wanted, start, start_step, *box):  # the common case: nothing to filter
             unsafe_from = next((t for t, q in enumerate(wanted) if not self._target_safe(q)), len(wanted))
         out = wanted
         if unsafe_from < len(wanted):
             out = self._filter(wanted, start, start_step, box, unsafe_from, interventions)
-            if out is None:
-                return self._reject(chunk, start, interventions, Reason.REJECTED, "no safe target found")
+            if isinstance(out, str):
+                return self._reject(chunk, start, interventions, Reason.REJECTED, out)
         problem = self.bounds.violation(out, start, start_step, *box)  # the proof, on what is returned
         if problem:
             return self._reject(chunk, start, interventions, Reason.BOUND_VIOLATED, problem)
         return SafetyResult(out, interventions)
 
-    def _filter(self, wanted, start, start_step, box, first, interventions) -> np.ndarray | None:
+    def _filter(self, wanted, start, start_step, box, first, interventions) -> np.ndarray | str:
         """Target by target from ``first`` (the ones before keep every bound already): limit the motion,
-        check the target, project it (or brake) when unsafe."""
+        check the target, project it (or brake) when unsafe. A str: why no safe chunk was found."""
         out = wanted.copy()
         path = np.vstack([start - start_step, start, out[:first]])  # what was sent before ``first``
         previous, step = path[-1], path[-1] - path[-2]
@@ -266,13 +272,17 @@ class SafetyLayer:
         for t in range(first, len(wanted)):
             low, high = self.bounds.step_range(previous, step, *box)
             if np.any(low > high + _TOL):  # cannot happen from a state that can stop; never guess
-                return None
+                j = int(np.argmax(low - high))
+                return f"target {t}: no step keeps {JOINT_NAMES[j]}'s bounds (range [{low[j]:.4f}, {high[j]:.4f}] is empty)"
             high = np.maximum(high, low)
             target = self._limit_motion(t, wanted[t], pace[t], previous, low, high, box, interventions)
             if not self._target_safe(target):
                 repaired = self._project_unsafe(t, target, wanted[t], previous, low, high, interventions)
                 if repaired is None:
-                    return self._stop_short(out, start, start_step, box, t, target, interventions)
+                    stopped = self._stop_short(out, start, start_step, box, t, target, interventions)
+                    if stopped is None:
+                        return f"no safe target: {self._unsafe_detail(t, target)}, with no repair or stop short of it"
+                    return stopped
                 target = repaired
             step = target - previous
             out[t] = previous = target
@@ -302,14 +312,18 @@ class SafetyLayer:
                 return stopped
         return None
 
-    def _fix_positions(self, chunk: np.ndarray, interventions: list[Intervention]) -> np.ndarray | None:
-        """Clamp small limit violations, project (or refuse) large ones. Vectorized over the chunk."""
+    def _fix_positions(self, chunk: np.ndarray, interventions: list[Intervention]) -> np.ndarray | str:
+        """Clamp small limit violations, project (or refuse: a str saying why) large ones. Vectorized over the chunk."""
         excess = np.maximum(self.lower - chunk, chunk - self.upper)  # (H, 14) > 0 where outside
         if not np.any(excess > 0):
             return chunk.copy()
         large = (excess > self.config.clamp_tolerance) & _ARM  # grippers are only ever clamped
         if np.any(large) and self.config.large_violation == "reject":
-            return None
+            t, j = np.unravel_index(int(np.argmax(np.where(large, excess, -np.inf))), excess.shape)
+            return (
+                f"target {t}: {JOINT_NAMES[j]} {chunk[t, j]:.4f} is {excess[t, j]:.4f} past its limits "
+                f"[{self.lower[j]:.4f}, {self.upper[j]:.4f}], more than the {self.config.clamp_tolerance:g} clamped"
+            )
         out = np.clip(chunk, self.lower, self.upper)
         for t, j in zip(*np.nonzero((excess > 0) & ~large.any(axis=1, keepdims=True))):
             interventions.append(Intervention(int(t), JOINT_NAMES[j], Reason.POSITION_CLAMPED, float(chunk[t, j]), float(out[t, j])))
@@ -374,7 +388,7 @@ class SafetyLayer:
             interventions.append(Intervention(t, None, Reason.COLLISION_PROJECTED, detail=how + pairs))
         after = self.ee_positions(fixed)
         for k, frame in enumerate(EE_FRAMES):
-            if not self._inside_box(ee[k]):
+            if not self._inside_box(ee[k], k):
                 interventions.append(Intervention(t, frame, Reason.WORKSPACE_PROJECTED, tuple(ee[k]), tuple(after[k]), detail=how))
         return fixed
 
@@ -387,8 +401,32 @@ class SafetyLayer:
         hold = np.repeat(np.clip(start, self.robot.lower, self.robot.upper)[None], len(chunk), axis=0)  # (H, 14)
         return SafetyResult(hold, interventions, rejected=True)
 
-    def _inside_box(self, ee: np.ndarray) -> bool:
-        return bool(np.all(ee >= self.workspace_low - _TOL) and np.all(ee <= self.workspace_high + _TOL))
+    def _set_workspace(self, start: np.ndarray) -> None:
+        """This check's box per end effector, (2, 3) each: the configured one, widened along an axis to where the
+        frame starts when it starts outside, so that it may come back but never go further out."""
+        ee = self.ee_positions(start)
+        self._box_low = np.minimum(self.workspace_low, ee)
+        self._box_high = np.maximum(self.workspace_high, ee)
+
+    def _inside_box(self, ee: np.ndarray, frame: int | None = None) -> bool:
+        """``ee``: (2, 3) both frames, or (3,) the one ``frame`` names; inside this check's box."""
+        low, high = (self._box_low, self._box_high) if frame is None else (self._box_low[frame], self._box_high[frame])
+        return bool(np.all(ee >= low - _TOL) and np.all(ee <= high + _TOL))
+
+    def _unsafe_detail(self, t: int, q: np.ndarray) -> str:
+        """What makes target ``t`` unsafe, named with its bound and amount."""
+        colliding, ee = self.collisions.check(q)
+        if colliding:
+            return f"target {t}: collision " + ", ".join(self.collisions.colliding_pairs(q))
+        parts = []
+        for k, frame in enumerate(EE_FRAMES):
+            for axis, name in enumerate("xyz"):
+                value, low, high = ee[k, axis], self._box_low[k, axis], self._box_high[k, axis]
+                if value > high + _TOL:
+                    parts.append(f"{frame} {name} {value:.3f} m above its bound {high:.3f} m by {value - high:.3f} m")
+                elif value < low - _TOL:
+                    parts.append(f"{frame} {name} {value:.3f} m below its bound {low:.3f} m by {low - value:.3f} m")
+        return f"target {t}: " + ("; ".join(parts) or "unsafe")
 
     def _target_safe(self, q: np.ndarray) -> bool:
         """Workspace and collisions of one target (one forward-kinematics pass)."""

@@ -9,8 +9,9 @@ The observation is openpi's ALOHA-style map, which the DIYRobot's client also se
 
 Cameras go by the model's slot names or the DIYRobot's aliases (kinrt_edge/core/joints.py), channels first (CHW, as
 openpi sends them) or last (HWC); cameras the policy does not take (ALOHA's ``cam_low``, ``images_prev``) are ignored,
-a camera the policy takes but the client did not send is masked, as the robot loop masks a stalled camera. With
-``units="deg"`` the state and the committed actions arrive in degrees and are converted to the bundle's radians.
+a camera the policy takes but the client did not send is masked, as the robot loop masks a stalled camera. The state
+and the committed actions arrive in the client's units and are converted to the robot's (``wire``, a
+kinrt_edge/runtime/units.py conversion: degrees for arm joints, a gripper's motor angle through the motor table).
 Every problem is one ``ObservationError`` naming the key, what was expected and what came.
 """
 
@@ -22,6 +23,7 @@ import numpy as np
 
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.core.joints import CAMERA_ALIASES
+from kinrt_edge.runtime.units import UnitConversion
 
 UNITS = ("rad", "deg")
 MAX_IMAGE_SIDE = 4096  # far above any camera here; a bigger "image" is a malformed or hostile request
@@ -31,8 +33,8 @@ MAX_IMAGE_SIDE = 4096  # far above any camera here; a bigger "image" is a malfor
 class Request:
     images: dict[str, np.ndarray]  # model slot -> uint8 (H, W, 3)
     prompt: str
-    state: np.ndarray  # (robot dim,) float32, the bundle's units
-    committed: np.ndarray | None  # (d, robot dim) float32, the bundle's units
+    state: np.ndarray  # (robot dim,) float32, the robot's units (rad, grippers in metres)
+    committed: np.ndarray | None  # (d, robot dim) float32, the robot's units
     seed: int | None
     masked_cameras: list[str]  # slots the policy takes that the request did not fill
     ignored_cameras: list[str]  # keys under "images" the policy does not take
@@ -63,12 +65,8 @@ def float_array(value, key: str, shape: tuple[int | None, ...]) -> np.ndarray:
     return value.astype(np.float32)
 
 
-def to_bundle_units(x: np.ndarray, units: str) -> np.ndarray:
-    return np.deg2rad(x).astype(np.float32) if units == "deg" else x
-
-
-def from_bundle_units(x: np.ndarray, units: str) -> np.ndarray:
-    return np.rad2deg(x).astype(np.float32) if units == "deg" else np.asarray(x, np.float32)
+def to_robot_units(x: np.ndarray, wire: UnitConversion | None) -> np.ndarray:
+    return x if wire is None or wire.identity else wire.to_robot(x).astype(np.float32)
 
 
 def image_hwc(value, key: str) -> np.ndarray:
@@ -101,15 +99,16 @@ def parse_images(images, camera_names: tuple[str, ...]) -> tuple[dict[str, np.nd
     return out, ignored
 
 
-def parse_request(obs, manifest, units: str = "rad") -> Request:
-    """Check one observation against the policy's manifest (cameras, robot dimension, real-time chunking)."""
+def parse_request(obs, manifest, wire: UnitConversion | None = None) -> Request:
+    """Check one observation against the policy's manifest (cameras, robot dimension, real-time chunking); ``wire``:
+    the client's units from the robot's (None: the robot's own)."""
     if not isinstance(obs, dict):
         raise ObservationError(f"a request is a map of observation keys (images, state, prompt), got {_describe(obs)}")
     missing = [k for k in ("images", "state", "prompt") if k not in obs]
     if missing:
         raise ObservationError(f"missing keys {missing}; a request holds images, state and prompt (got keys {sorted(map(str, obs))})")
     dim = manifest.robot_dim
-    state = to_bundle_units(float_array(obs["state"], "state", (dim,)), units)
+    state = to_robot_units(float_array(obs["state"], "state", (dim,)), wire)
     prompt = obs["prompt"]
     if isinstance(prompt, bytes):
         prompt = prompt.decode("utf-8", errors="replace")
@@ -120,7 +119,7 @@ def parse_request(obs, manifest, units: str = "rad") -> Request:
     images, ignored = parse_images(obs["images"], tuple(manifest.camera_names))
     committed = obs.get("committed")
     if committed is not None:
-        committed = to_bundle_units(float_array(committed, "committed", (None, dim)), units)
+        committed = to_robot_units(float_array(committed, "committed", (None, dim)), wire)
         max_delay = 0 if manifest.rtc is None else int(manifest.rtc["max_delay"])
         if len(committed) > max_delay:
             raise ObservationError(f"committed: {len(committed)} actions, this policy takes at most {max_delay} (its max_delay)")

@@ -9,6 +9,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from kinrt_edge.core.errors import ConfigError
+from kinrt_edge.robot.motor_limits import load_motor_table
 from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.serving.runner import serve_forever
@@ -24,7 +25,8 @@ class ServeOptions:
     host: str = "0.0.0.0"
     port: int = 8000
     protocol: str = "openpi"
-    units: str = "rad"
+    units: str = "rad"  # the client's (kinrt_edge/runtime/units.py); the bundle's own are converted to and from them
+    motors: Path | None = None  # the motor table whose gripper scale maps travel <-> motor angle (None: the shipped one)
     threads: int | None = None
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
 
@@ -32,7 +34,8 @@ class ServeOptions:
 def make_server(policy, options: ServeOptions):
     if options.protocol not in PROTOCOLS:
         raise ConfigError(f"--protocol {options.protocol}: choose {' or '.join(PROTOCOLS)}")
-    return PROTOCOLS[options.protocol](PolicyService(policy, options.units), options.max_message_bytes)
+    table = None if options.motors is None else load_motor_table(options.motors)
+    return PROTOCOLS[options.protocol](PolicyService(policy, options.units, table), options.max_message_bytes)
 
 
 def serve(bundle: Path | None, options: ServeOptions, console: Console) -> None:
@@ -45,7 +48,7 @@ def serve(bundle: Path | None, options: ServeOptions, console: Console) -> None:
 
     def ready(port: int) -> None:
         console.print(
-            f"serving {escape(str(bundle_dir))} ({m.num_experts} experts, H={m.horizon}, {m.control_hz:g} Hz, units {options.units}) "
+            f"serving {escape(str(bundle_dir))} ({m.num_experts} experts, H={m.horizon}, {m.control_hz:g} Hz, bundle units {m.state_units}, client units {options.units}) "
             f"on {scheme}://{escape(options.host)}:{port} ({options.protocol}); Ctrl-C stops"
         )
 

@@ -2,7 +2,9 @@
 
 Every connection's requests go through one single-thread worker: inferences never overlap (ONNX Runtime already
 uses the cores for one), and requests are run in the order they arrived, whichever client sent them. The reply is the
-policy's output in the client's units plus openpi's ``server_timing``.
+policy's output in the client's units plus openpi's ``server_timing``. Units are converted at one boundary
+(kinrt_edge/runtime/units.py): the policy runs in its bundle's units behind ``with_robot_units``, and the client's
+(``--units``) are converted from and to the robot's, a gripper's motor angle through the motor table.
 """
 
 from __future__ import annotations
@@ -14,10 +16,12 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from firmware_bridge.motor_table import MotorTable
 from kinrt_edge import __version__
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.joints import CAMERA_ALIASES
-from kinrt_edge.serving.request import UNITS, from_bundle_units, parse_request
+from kinrt_edge.runtime.units import UnitConversion, with_robot_units
+from kinrt_edge.serving.request import UNITS, parse_request
 
 log = logging.getLogger("kinrt_edge.serving")
 SERVER_NAME = "kinrt-edge"  # metadata["server"]: how a remote executor tells this server from a plain openpi one
@@ -50,10 +54,16 @@ def server_metadata(manifest, units: str) -> dict:
 
 
 class PolicyService:
-    def __init__(self, policy, units: str = "rad"):
+    def __init__(self, policy, units: str = "rad", table: MotorTable | None = None):
+        """``units``: the client's; ``table``: the motor table whose gripper scale maps finger travel to motor angle
+        (default: the shipped one)."""
         if units not in UNITS:
-            raise KinRTError(f"--units {units}: choose rad (the bundle's own) or deg (state in and actions out in degrees)")
-        self.policy, self.units = policy, units
+            raise KinRTError(
+                f"--units {units}: choose rad (radians, grippers in metres) or deg (degrees, grippers as motor angle in degrees)"
+            )
+        table = MotorTable.default() if table is None else table
+        self.policy, self.units = with_robot_units(policy, table), units  # the policy now takes and returns robot units
+        self.wire = UnitConversion.for_table(units, policy.manifest.joint_names, table)
         self.metadata = server_metadata(policy.manifest, units)
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-serve")
 
@@ -61,7 +71,7 @@ class PolicyService:
         """One request -> the reply map (runs in the worker); ``RequestError`` with one clear message otherwise."""
         started = time.perf_counter()
         try:
-            request = parse_request(obs, self.policy.manifest, self.units)
+            request = parse_request(obs, self.policy.manifest, self.wire)
             t0 = time.perf_counter()
             out = self.policy.infer(request.images, request.prompt, request.state, seed=request.seed, committed=request.committed)
             infer_ms = (time.perf_counter() - t0) * 1e3
@@ -74,7 +84,7 @@ class PolicyService:
         if submitted is not None:
             timing["queue_ms"] = (started - submitted) * 1e3  # waiting behind other clients' inferences
         return {
-            "actions": from_bundle_units(out.actions, self.units),
+            "actions": self.wire.to_bundle(out.actions),
             "expert": int(out.expert),
             "router_probs": np.asarray(out.router_probs, np.float32),
             "policy_timing": {k: float(v) for k, v in out.timings_ms.items()},

@@ -15,22 +15,58 @@ already stored are skipped and count toward ``episodes``.
 ``dataset_format="lerobot"`` writes a LeRobot v3.0 dataset instead (parquet + H.264 videos,
 `kinrt_edge.data.lerobot_writer`): written whole into a hidden sibling and moved into place at the end, so
 it never resumes and an interrupted collection leaves nothing.
+
+``-o`` is checked before the first episode (`check_collect_output`): a folder of the format's own kind is
+resumed (kinrt) or, with ``force``, replaced once the new dataset is complete; any other file or folder is
+refused, ``force`` or not.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from kinrt_edge.data.dataset import DatasetError, DatasetMeta, DemoWriter, Episode
+from kinrt_edge.core.outputs import check_output, replacing_folder
+from kinrt_edge.data.dataset import FORMAT_NAME, INDEX_FILE, DatasetError, DatasetMeta, DemoWriter, Episode
 from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim
 from kinrt_edge.sim.expert import scripted_episode
 
 BUDGET_HZ = 20.0  # Task.max_steps counts control steps at this rate
 FORMATS = ("kinrt", "lerobot")
+SIM_ROBOT_TYPE = "diyrobot_sim"  # the robot_type of the LeRobot datasets collect writes: what --force may replace
+KINDS = {"kinrt": "a kinrt-edge dataset folder", "lerobot": "a LeRobot dataset of sim demonstrations"}
+
+
+def _json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def is_kinrt_dataset(path: Path) -> bool:
+    return path.is_dir() and _json(path / INDEX_FILE).get("format") == FORMAT_NAME
+
+
+def is_sim_lerobot_dataset(path: Path) -> bool:
+    """A LeRobot dataset that collect recorded; one of a real robot (another robot_type) is never replaced."""
+    info = _json(path / "meta" / "info.json")
+    return path.is_dir() and "codebase_version" in info and info.get("robot_type") == SIM_ROBOT_TYPE
+
+
+def check_collect_output(out: str | os.PathLike, dataset_format: str, force: bool) -> bool:
+    """Refuse ``out`` unless absent, empty or of ``dataset_format``'s own kind; return whether it is to be replaced.
+    A kinrt dataset without ``force`` is resumed (DemoWriter checks its settings), a LeRobot one is never resumed."""
+    own = is_kinrt_dataset if dataset_format == "kinrt" else is_sim_lerobot_dataset
+    resumable = dataset_format == "kinrt"
+    ours = check_output(out, KINDS[dataset_format], own, force or resumable, command="kinrt-edge collect")
+    return ours and force
 
 
 def record_episode(sim: DIYRobotSim, seed: int) -> Episode:
@@ -76,13 +112,20 @@ def collect(
     max_attempts: int = 3,
     on_episode: Callable[[str, Episode, TaskTally], None] | None = None,
     dataset_format: str = "kinrt",
+    replace: bool = False,
 ) -> dict[str, TaskTally]:
-    """Collect ``episodes`` successful demonstrations of each task into ``out``; returns a tally per task."""
+    """Collect ``episodes`` successful demonstrations of each task into ``out``; returns a tally per task.
+    ``replace`` (what `check_collect_output` said): write a new dataset that takes ``out``'s place only when done."""
+    with replacing_folder(out, replace) as folder:
+        return _collect_into(folder, tasks, episodes, image_size, seed, control_hz, keep_failed, max_attempts, on_episode, dataset_format)
+
+
+def _collect_into(out, tasks, episodes, image_size, seed, control_hz, keep_failed, max_attempts, on_episode, dataset_format):
     meta = DatasetMeta(control_hz=control_hz, image_size=image_size)
     if dataset_format == "lerobot":
         from kinrt_edge.data.lerobot_writer import LeRobotWriter  # pyarrow: only for this format
 
-        writer = LeRobotWriter(out, meta)
+        writer = LeRobotWriter(out, meta, robot_type=SIM_ROBOT_TYPE)
         try:
             tallies = _collect(writer, {}, tasks, episodes, seed, control_hz, image_size, keep_failed, max_attempts, on_episode)
         except BaseException:

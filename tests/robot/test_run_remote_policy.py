@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 import numpy as np
@@ -12,6 +13,7 @@ from typer.testing import CliRunner
 
 from kinrt_edge.cli import app
 from kinrt_edge.robot.can_robot import CanRobot
+from kinrt_edge.runtime.executor import ChunkExecutor
 
 runner = CliRunner()
 
@@ -56,10 +58,17 @@ def test_a_virtual_robot_episode_with_the_policy_on_a_server(serve_process, tmp_
 def test_a_server_killed_mid_episode_stops_the_robot_at_once_and_parks_it(serve_process, tmp_path, monkeypatch, kill_at):
     proc, url = serve_process.proc, serve_process.url
     sent: list[np.ndarray] = []
-    send = CanRobot.send_targets
+    send, run_episode = CanRobot.send_targets, ChunkExecutor.run_episode
+    in_episode = threading.Event()  # the approach's targets come first and are not the policy's
 
-    def spy(self, targets):  # the real send, recorded; the server dies right after the kill_at-th target
+    def episode(self, *args, **kwargs):
+        in_episode.set()
+        return run_episode(self, *args, **kwargs)
+
+    def spy(self, targets):  # the real send, recorded; the server dies right after the episode's kill_at-th target
         send(self, targets)
+        if not in_episode.is_set():
+            return
         sent.append(np.array(targets))
         if len(sent) == kill_at:
             proc.kill()
@@ -67,6 +76,7 @@ def test_a_server_killed_mid_episode_stops_the_robot_at_once_and_parks_it(serve_
             time.sleep(0.3)  # the link's end reaches the client (the motors hold the last target meanwhile)
 
     monkeypatch.setattr(CanRobot, "send_targets", spy)
+    monkeypatch.setattr(ChunkExecutor, "run_episode", episode)
     out = tmp_path / "runs"
     result = run_remote(url, out, 200)
     assert result.exit_code == 1

@@ -11,6 +11,9 @@ import cv2
 import numpy as np
 from serving_helpers import ALIASES, observation, serving
 
+from firmware_bridge.motor_table import MotorTable
+from kinrt_edge.core.joints import GRIPPER_INDICES, JOINT_NAMES
+from kinrt_edge.runtime.units import UnitConversion
 from kinrt_edge.serving.diyrobot_wire import encode_array, frame
 
 
@@ -86,13 +89,16 @@ def test_jpeg_images_and_degrees_as_the_diyrobot_sends_them(tiny_policy):
         for k, v in images.items()
     }
     local = tiny_policy.infer(seen, prompt, state, seed=4)
-    obs = {"images": {ALIASES[k]: jpeg(v) for k, v in images.items()}, "state": np.rad2deg(state).tolist(), "prompt": prompt, "seed": 4}
+    # the DIYRobot's units: arm joints in degrees, each gripper as its motor angle (the shipped table: 50 motor rad per metre)
+    wire = UnitConversion.for_table("deg", JOINT_NAMES, MotorTable.default())
+    assert wire.factor[GRIPPER_INDICES[0]] == np.rad2deg(50.0)
+    obs = {"images": {ALIASES[k]: jpeg(v) for k, v in images.items()}, "state": wire.to_bundle(state).tolist(), "prompt": prompt, "seed": 4}
     with serving(tiny_policy, protocol="diyrobot-tcp", units="deg") as port:
         client = TcpClient(port)
         reply = client.ask({"cmd": "predict", "obs": obs})
         client.close()
     assert reply["ok"], reply
-    np.testing.assert_allclose(decoded(reply["actions"]), np.rad2deg(local.actions), rtol=1e-4, atol=1e-2)
+    np.testing.assert_allclose(decoded(reply["actions"]), wire.to_bundle(local.actions), rtol=1e-4, atol=1e-2)
 
 
 def test_bad_messages_each_get_an_error_reply_and_the_server_goes_on(tiny_policy):

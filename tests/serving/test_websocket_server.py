@@ -11,8 +11,11 @@ import websockets
 from serving_helpers import ALIASES, aloha_request, observation, serving
 from websockets.sync.client import connect
 
-from kinrt_edge.core.joints import CAMERA_NAMES, JOINT_NAMES
+from kinrt_edge.core.joints import CAMERA_NAMES, GRIPPER_INDICES, JOINT_NAMES
 from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
+
+GRIPPERS = list(GRIPPER_INDICES)
+GRIPPER_SCALE = 50.0  # the shipped motor table's: motor rad per metre of finger travel
 
 
 def client(port: int):
@@ -89,17 +92,22 @@ def test_committed_actions_start_the_remote_chunk(tiny_policy):
     assert np.abs(out["actions"][4:] - plain["actions"][4:]).max() > 1e-5
 
 
-def test_units_deg_takes_the_state_and_gives_the_actions_in_degrees(tiny_policy):
+def test_units_deg_takes_the_state_and_gives_the_actions_in_degrees_grippers_as_motor_angle(tiny_policy):
     request = aloha_request(tiny_policy, 4, seed=5)
     with serving(tiny_policy, units="rad") as port:
         ws, _ = client(port)
         rad = ask(ws, request)
         ws.close()
+    state = request["state"].astype(np.float64)
+    deg_state = np.rad2deg(state)
+    deg_state[GRIPPERS] = np.rad2deg(GRIPPER_SCALE * state[GRIPPERS])  # the gripper's motor angle, not its metres in "degrees"
     with serving(tiny_policy, units="deg") as port:
         ws, _ = client(port)
-        deg = ask(ws, request | {"state": np.rad2deg(request["state"]).astype(np.float32)})
+        deg = ask(ws, request | {"state": deg_state.astype(np.float32)})
         ws.close()
-    np.testing.assert_allclose(deg["actions"], np.rad2deg(rad["actions"]), rtol=1e-5, atol=1e-3)
+    want = np.rad2deg(rad["actions"].astype(np.float64))
+    want[:, GRIPPERS] = np.rad2deg(GRIPPER_SCALE * rad["actions"][:, GRIPPERS])
+    np.testing.assert_allclose(deg["actions"], want, rtol=1e-5, atol=1e-3)
 
 
 def test_the_health_check_answers_ok_over_plain_http(tiny_policy):
@@ -173,3 +181,24 @@ def test_a_message_over_the_limit_closes_only_its_connection(tiny_policy):
         assert metadata["server"] == "kinrt-edge"
         assert not isinstance(ask(ws2, aloha_request(tiny_policy)), str)
         ws2.close()
+
+
+def test_units_deg_maps_the_gripper_through_the_motors_table_given(tiny_policy, tmp_path):
+    """`serve --units deg --motors T.toml`: a gripper's motor angle follows that table's scale, not the shipped one's."""
+    from importlib import resources
+
+    shipped = resources.files("firmware_bridge").joinpath("motors.toml").read_text()
+    assert shipped.count("scale = 50.0") == 2
+    (tmp_path / "t.toml").write_text(shipped.replace("scale = 50.0", "scale = 40.0", 1))  # the left gripper's
+    request = aloha_request(tiny_policy, 4, seed=5)
+    with serving(tiny_policy, units="rad") as port:
+        ws, _ = client(port)
+        rad = ask(ws, request)
+        ws.close()
+    state = np.rad2deg(request["state"].astype(np.float64))
+    state[GRIPPERS] = np.rad2deg([40.0, 50.0] * request["state"][GRIPPERS].astype(np.float64))
+    with serving(tiny_policy, units="deg", motors=tmp_path / "t.toml") as port:
+        ws, _ = client(port)
+        deg = ask(ws, request | {"state": state.astype(np.float32)})
+        ws.close()
+    np.testing.assert_allclose(deg["actions"][:, GRIPPERS], np.rad2deg([40.0, 50.0] * rad["actions"][:, GRIPPERS]), rtol=1e-5, atol=1e-3)
