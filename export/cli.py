@@ -150,9 +150,7 @@ def train_cmd(
     seed: int = typer.Option(0, help="Seed of the initialisation, the sampler and the flow-matching noise."),
     threads: Optional[int] = typer.Option(None, min=1, help="torch threads (default: all cores)."),
     resume: bool = typer.Option(False, help="Continue from <output>.state if it exists."),
-    force: bool = typer.Option(
-        False, help="Replace an existing KinRT checkpoint at -o (and its .state). Any other file there is refused."
-    ),
+    force: bool = typer.Option(False, help="Replace an existing KinRT checkpoint at -o (and its .state). Any other file there is refused."),
     init_from: Optional[Path] = typer.Option(
         None, help="Fine-tune: start from this checkpoint's weights (same preset and routing), a fresh optimizer and schedule."
     ),

@@ -34,7 +34,7 @@ from export.parity import check_parity, parity_samples, rtc_spec
 from kinrt_edge.core.errors import ExportError
 from kinrt_edge.core.graph_io import EXPERT_INPUTS, EXPERT_OUTPUTS, PREFIX_OUTPUTS, prefix_input_names
 from kinrt_edge.core.manifest import CONTRACT_KEY, UNITS, Manifest, contract_digest, write_manifest
-from kinrt_edge.runtime.units import radian_problems
+from kinrt_edge.core.units import radian_problems
 
 FP32_TOLERANCE = 1e-4
 # Fold only small constants: big weights must stay separate initializers (shared halves, dedup).
@@ -187,7 +187,7 @@ def export_bundle(
     always done for a checkpoint loaded here), so a full-size model and its graphs are never in memory together.
     ``fuse``: rewrite the graphs into fewer, larger kernels (export.fusions; opset 23); False writes them as traced.
     ``merged``: also write `experts.onnx`, every expert in one graph (export.merged_experts; two experts or more).
-    ``units``: of the state and actions, "rad" or "deg" (kinrt_edge/runtime/units.py), when the checkpoint does not say;
+    ``units``: of the state and actions, "rad" or "deg" (kinrt_edge/core/units.py), when the checkpoint does not say;
     None: the checkpoint's, else rad."""
     out_dir = Path(out_dir)
     bundle_writer.check_target(out_dir, force)  # before loading: refusing must not wait for a large checkpoint
@@ -220,7 +220,9 @@ def export_bundle(
     rtc = rtc_spec(cfg)
     with bundle_writer.staged_bundle(out_dir) as tmp:
         # what the graphs are exported for, sealed into the prefix graph (hashed in the manifest): see contract_digest
-        digest = contract_digest(cfg, steps, ckpt.joint_names, ckpt.delta_mask, ckpt.state_stats, ckpt.action_stats, ckpt.tokenizer, rtc, units)
+        digest = contract_digest(
+            cfg, steps, ckpt.joint_names, ckpt.delta_mask, ckpt.state_stats, ckpt.action_stats, ckpt.tokenizer, rtc, units
+        )
         prefix_spec, expert_specs, sharing = _write_graphs(model, samples[0], steps, digest, tmp, progress, fuse)
         if tokenizer is not None:  # hashed into the manifest's files with the graphs by write_manifest
             tokenizer_file.copy_into(ckpt.tokenizer, tokenizer, tmp)

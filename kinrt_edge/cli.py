@@ -210,7 +210,11 @@ def run(
     seed: int = typer.Option(0, min=0, help="First episode seed (scene randomization and policy noise)."),
     max_steps: Optional[int] = typer.Option(None, min=1, help="Control steps per episode (default: the task's budget)."),
     record: Optional[Path] = typer.Option(None, help="Write a video (.mp4) of the camera views side by side."),
-    control_hz: Optional[float] = typer.Option(None, min=0.1, help="Control rate; must match the bundle's (sim default: the bundle's; robot: the motor table's [bus] control_hz, which this must equal)."),
+    control_hz: Optional[float] = typer.Option(
+        None,
+        min=0.1,
+        help="Control rate; must match the bundle's (sim default: the bundle's; robot: the motor table's [bus] control_hz, which this must equal).",
+    ),
     out: Path = typer.Option(Path("runs"), help="Folder for the episode summary JSON files."),
     actions_per_chunk: int = typer.Option(25, min=1, help="Actions executed from each chunk before switching."),
     delay: int = delay_option(),
@@ -350,7 +354,9 @@ def serve_cmd(
         help="The client's units, whatever the bundle's: rad (radians, grippers in metres) or deg (the DIYRobot's: degrees, "
         "grippers as motor angle in degrees, through --motors' gripper scale).",
     ),
-    motors: Optional[Path] = typer.Option(None, help="Motor table whose gripper scale maps finger travel to motor angle (default: the shipped one)."),
+    motors: Optional[Path] = typer.Option(
+        None, help="Motor table whose gripper scale maps finger travel to motor angle (default: the shipped one)."
+    ),
     threads: Optional[int] = typer.Option(None, min=1, callback=thread_count, help="ONNX Runtime intra-op threads (default: all cores)."),
 ):
     """Serve a policy to remote robots: openpi's websocket protocol (an unmodified openpi-client works) or the DIYRobot's TCP one."""

@@ -104,7 +104,9 @@ def test_cluster_refuses_another_file_and_replaces_labels_only_with_force(demos,
     for other in (weights, broken):
         before = fingerprint(other)
         for force in ([], ["--force"]):
-            refused(runner.invoke(app, ["cluster", str(demos), "--k", "4", "-o", str(other), *force]), "not a labels file", "choose another -o")
+            refused(
+                runner.invoke(app, ["cluster", str(demos), "--k", "4", "-o", str(other), *force]), "not a labels file", "choose another -o"
+            )
             assert fingerprint(other) == before
     folder = tmp_path / "folder"
     (folder / "x").mkdir(parents=True)

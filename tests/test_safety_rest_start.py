@@ -54,8 +54,10 @@ def test_from_rest_a_hand_never_goes_further_out_than_it_started(layer):
     result = layer.check(toward(layer, up / 0.3, steps=10), REST)
     for q in result.targets:
         assert np.all(layer.ee_positions(q)[:, 2] <= start_z + 1e-6)
-    assert result.rejected or any(i.reason in (Reason.WORKSPACE_PROJECTED, Reason.REJECTED) for i in result.interventions) or (
-        np.abs(result.targets - REST).max() < 1e-9
+    assert (
+        result.rejected
+        or any(i.reason in (Reason.WORKSPACE_PROJECTED, Reason.REJECTED) for i in result.interventions)
+        or (np.abs(result.targets - REST).max() < 1e-9)
     )
 
 

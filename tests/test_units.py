@@ -1,4 +1,4 @@
-"""A bundle's units (kinrt_edge/runtime/units.py): arm joints degrees <-> radians, a gripper's motor angle <-> finger
+"""A bundle's units (kinrt_edge/core/units.py): arm joints degrees <-> radians, a gripper's motor angle <-> finger
 travel through the motor table's gripper scale; `export` records them and refuses radians that cannot be radians; the
 manifest reads a bundle from before units as radians."""
 
@@ -21,7 +21,7 @@ from kinrt_edge.core.joints import GRIPPER_INDICES, JOINT_NAMES
 from kinrt_edge.core.manifest import MANIFEST_NAME, Manifest, read_manifest
 from kinrt_edge.core.manifest_schema import validate
 from kinrt_edge.core.transforms import NormStats
-from kinrt_edge.runtime.units import UnitConversion, radian_problems, with_robot_units
+from kinrt_edge.core.units import UnitConversion, radian_problems, with_robot_units
 
 ARM = [i for i in range(len(JOINT_NAMES)) if i not in GRIPPER_INDICES]
 
@@ -133,3 +133,20 @@ def test_unknown_units_are_refused_by_the_schema_and_the_reader(tiny_bundle, tmp
     (tmp_path / MANIFEST_NAME).write_text(json.dumps(data))
     with pytest.raises(BundleError, match=r"units 'mm' is not one of rad, deg"):
         read_manifest(tmp_path)
+
+
+def test_a_bundles_start_pose_is_read_in_its_units(tiny_bundle):
+    """`start_pose` is recorded in the bundle's units (as its statistics): a degree bundle's reaches the robot in
+    radians, its grippers' motor degrees as metres of travel through the table."""
+    from kinrt_edge.robot.run import resolve_start_pose
+    from kinrt_edge.safety import SafetyLayer
+
+    table, safety = MotorTable.default(), SafetyLayer(20.0)
+    home = safety.robot.home
+    rad = dataclasses.replace(read_manifest(tiny_bundle), start_pose=tuple(home))
+    deg = dataclasses.replace(rad, units="deg", start_pose=tuple(UnitConversion.for_table("deg", rad.joint_names, table).to_bundle(home)))
+    for manifest in (rad, deg):
+        pose, what = resolve_start_pose("bundle", manifest, table, safety)
+        assert what == "start pose (bundle)"
+        np.testing.assert_allclose(pose, home, atol=1e-5)
+    assert np.abs(np.array(deg.start_pose) - home).max() > 1.0  # degrees, not radians, in the manifest

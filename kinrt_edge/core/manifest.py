@@ -68,7 +68,7 @@ REQUIRED = (
 # guessed value, so the format version stays (and an older kinrt-edge still reads a newer bundle).
 OPTIONAL = ("task_prompts", "rtc", "units", "start_pose")
 RTC_METHODS = ("prefix_conditioning", "inpainting")  # trained with training-time RTC, or inpainted in the graph
-# The units of state and actions (kinrt_edge/runtime/units.py converts at the robot's boundary): "rad", the robot's own
+# The units of state and actions (kinrt_edge/core/units.py converts at the robot's boundary): "rad", the robot's own
 # (arm joints in radians, grippers in metres of finger travel; absent reads as it: every older bundle), or "deg" (the
 # DIYRobot's recordings: arm joints in degrees, grippers as motor angle in degrees).
 UNITS = ("rad", "deg")
@@ -148,7 +148,15 @@ class Manifest:
 
     def contract_digest(self) -> str:
         return contract_digest(
-            self.config, self.steps, self.joint_names, self.delta_mask, self.state_stats, self.action_stats, self.tokenizer, self.rtc, self.state_units
+            self.config,
+            self.steps,
+            self.joint_names,
+            self.delta_mask,
+            self.state_stats,
+            self.action_stats,
+            self.tokenizer,
+            self.rtc,
+            self.state_units,
         )
 
     def transform(self) -> ObservationTransform:

@@ -146,7 +146,7 @@ SCHEMA = {
             "additionalProperties": False,
             "properties": {"method": {"enum": list(RTC_METHODS)}, "max_delay": {"type": "integer", "minimum": 0}},
         },
-        # of state, actions and their norm stats; absent: rad (kinrt_edge/runtime/units.py)
+        # of state, actions and their norm stats; absent: rad (kinrt_edge/core/units.py)
         "units": {"enum": list(UNITS)},
         # the demonstrations' mean first state, in `units`: where run --robot brings the arms first
         "start_pose": {"type": ["array", "null"], "items": {"type": "number"}},

@@ -29,8 +29,8 @@ import numpy as np
 
 from firmware_bridge.motor_table import MotorTable
 from kinrt_edge.core.joints import CAMERA_ALIASES, CAMERA_NAMES, JOINT_NAMES, NUM_JOINTS
+from kinrt_edge.core.units import UnitConversion
 from kinrt_edge.data.dataset import DatasetError
-from kinrt_edge.runtime.units import UnitConversion
 
 INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"
@@ -68,7 +68,7 @@ class ResolvedKeys:
     state: str
     action: str
     units: str  # what the dataset's vectors were read as: deg or rad
-    # dataset units <-> the robot's (kinrt_edge/runtime/units.py): degrees, each gripper's motor angle through the
+    # dataset units <-> the robot's (kinrt_edge/core/units.py): degrees, each gripper's motor angle through the
     # shipped motor table's gripper scale (the DIYRobot's recorder writes the gripper motor's angle, not travel)
     conversion: UnitConversion
 
@@ -180,7 +180,11 @@ def to_policy_stats(stats: dict, keys: ResolvedKeys) -> dict[str, dict[str, np.n
         # mean, quantiles and extremes convert as values; std (a spread) only scales, never shifted
         factor = keys.conversion.factor
         converted = {
-            k: (np.asarray(v, dtype=np.float64).reshape(-1) / np.abs(factor) if k == "std" else keys.to_robot(np.asarray(v, np.float64).reshape(-1)))
+            k: (
+                np.asarray(v, dtype=np.float64).reshape(-1) / np.abs(factor)
+                if k == "std"
+                else keys.to_robot(np.asarray(v, np.float64).reshape(-1))
+            )
             for k, v in entry.items()
             if k != "count" and np.asarray(v).size == NUM_JOINTS
         }

@@ -31,6 +31,7 @@ from kinrt_edge.core.fsio import atomic_write, write_json
 from kinrt_edge.core.joints import CAMERA_ALIASES, JOINT_NAMES
 from kinrt_edge.core.manifest import read_manifest
 from kinrt_edge.core.text import shorten
+from kinrt_edge.core.units import UnitConversion, with_robot_units
 from kinrt_edge.robot.approach import SETTLE_S, check_goal, load_start_pose, plan_approach, run_approach
 from kinrt_edge.robot.calibration_store import resolve_calibration, robot_table_path
 from kinrt_edge.robot.can_robot import CanRobot
@@ -40,7 +41,6 @@ from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.executor import CROSSFADE_STEPS, ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.runtime.remote_policy import RemotePolicy
-from kinrt_edge.runtime.units import UnitConversion, with_robot_units
 from kinrt_edge.safety import SafetyLayer
 
 DEFAULT_MAX_STEPS = 400
@@ -245,7 +245,12 @@ def _approach(robot, goal: np.ndarray, what: str, safety: SafetyLayer, dry_run: 
     plan = plan_approach(robot.read_state(), goal, safety, what)
     peak = plan.peak_speed / safety.robot.velocity
     console.print(escape(plan.describe(safety.robot.velocity) if dry_run else plan.describe().splitlines()[0]))
-    summary = {"to": what, "steps": len(plan.targets), "seconds": round(plan.duration_s, 3), "peak_speed_share": round(float(peak.max()), 4)}
+    summary = {
+        "to": what,
+        "steps": len(plan.targets),
+        "seconds": round(plan.duration_s, 3),
+        "peak_speed_share": round(float(peak.max()), 4),
+    }
     if not dry_run:
         reached = run_approach(robot, plan, safety, settle_s=SETTLE_S if settle else None)
         summary["reached_error"] = round(float(np.abs(reached - goal).max()), 5)
@@ -302,7 +307,9 @@ def _run_episodes(policy, robot, safety, start_pose, bundle_dir, prompt, table, 
                 summaries.append(summary)
                 _print_episode(summary, console)
         # Back to rest along a checked path; on any other ending the bridge parks (robot.close) as before.
-        run_summary["return"] = _approach(robot, table_rest_pose(robot.bus.table), "rest pose", safety, options.dry_run, console, settle=False)
+        run_summary["return"] = _approach(
+            robot, table_rest_pose(robot.bus.table), "rest pose", safety, options.dry_run, console, settle=False
+        )
     except BaseException as err:
         run_summary["stopped_by"] = "interrupted (Ctrl-C)" if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
         raise

@@ -96,7 +96,9 @@ def checked_metadata(metadata: dict, url: str, joint_names: tuple[str, ...] = JO
     if units not in UNITS:
         f.fail("units", units, f"one of {list(UNITS)}")
     prompts = metadata.get("task_prompts") or None
-    if prompts is not None and not (isinstance(prompts, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in prompts.items())):
+    if prompts is not None and not (
+        isinstance(prompts, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in prompts.items())
+    ):
         f.fail("task_prompts", prompts, "a map of task name to prompt text")
     return dict(
         joint_names=joints,

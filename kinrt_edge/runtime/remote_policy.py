@@ -27,9 +27,9 @@ from websockets.sync.client import connect
 from firmware_bridge.motor_table import MotorTable
 from kinrt_edge.core.errors import ConfigError, KinRTError, ObservationError, RemotePolicyError
 from kinrt_edge.core.joints import CAMERA_ALIASES
+from kinrt_edge.core.units import UnitConversion
 from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
 from kinrt_edge.runtime.remote_checks import checked_metadata, checked_reply
-from kinrt_edge.runtime.units import UnitConversion
 
 SLOT_TO_ALIAS = {slot: alias for alias, slot in CAMERA_ALIASES.items()}
 MAX_REPLY_BYTES = 64 << 20

@@ -11,7 +11,7 @@ Cameras go by the model's slot names or the DIYRobot's aliases (kinrt_edge/core/
 openpi sends them) or last (HWC); cameras the policy does not take (ALOHA's ``cam_low``, ``images_prev``) are ignored,
 a camera the policy takes but the client did not send is masked, as the robot loop masks a stalled camera. The state
 and the committed actions arrive in the client's units and are converted to the robot's (``wire``, a
-kinrt_edge/runtime/units.py conversion: degrees for arm joints, a gripper's motor angle through the motor table).
+kinrt_edge/core/units.py conversion: degrees for arm joints, a gripper's motor angle through the motor table).
 Every problem is one ``ObservationError`` naming the key, what was expected and what came.
 """
 
@@ -23,7 +23,7 @@ import numpy as np
 
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.core.joints import CAMERA_ALIASES
-from kinrt_edge.runtime.units import UnitConversion
+from kinrt_edge.core.units import UnitConversion
 
 UNITS = ("rad", "deg")
 MAX_IMAGE_SIDE = 4096  # far above any camera here; a bigger "image" is a malformed or hostile request

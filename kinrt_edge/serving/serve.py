@@ -8,8 +8,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.markup import escape
 
+from firmware_bridge.motor_table import MotorTable
 from kinrt_edge.core.errors import ConfigError
-from kinrt_edge.robot.motor_limits import load_motor_table
 from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.serving.runner import serve_forever
@@ -25,7 +25,7 @@ class ServeOptions:
     host: str = "0.0.0.0"
     port: int = 8000
     protocol: str = "openpi"
-    units: str = "rad"  # the client's (kinrt_edge/runtime/units.py); the bundle's own are converted to and from them
+    units: str = "rad"  # the client's (kinrt_edge/core/units.py); the bundle's own are converted to and from them
     motors: Path | None = None  # the motor table whose gripper scale maps travel <-> motor angle (None: the shipped one)
     threads: int | None = None
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
@@ -34,7 +34,7 @@ class ServeOptions:
 def make_server(policy, options: ServeOptions):
     if options.protocol not in PROTOCOLS:
         raise ConfigError(f"--protocol {options.protocol}: choose {' or '.join(PROTOCOLS)}")
-    table = None if options.motors is None else load_motor_table(options.motors)
+    table = None if options.motors is None else MotorTable.load(options.motors)  # only its gripper scales are read
     return PROTOCOLS[options.protocol](PolicyService(policy, options.units, table), options.max_message_bytes)
 
 

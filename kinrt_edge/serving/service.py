@@ -3,7 +3,7 @@
 Every connection's requests go through one single-thread worker: inferences never overlap (ONNX Runtime already
 uses the cores for one), and requests are run in the order they arrived, whichever client sent them. The reply is the
 policy's output in the client's units plus openpi's ``server_timing``. Units are converted at one boundary
-(kinrt_edge/runtime/units.py): the policy runs in its bundle's units behind ``with_robot_units``, and the client's
+(kinrt_edge/core/units.py): the policy runs in its bundle's units behind ``with_robot_units``, and the client's
 (``--units``) are converted from and to the robot's, a gripper's motor angle through the motor table.
 """
 
@@ -20,7 +20,7 @@ from firmware_bridge.motor_table import MotorTable
 from kinrt_edge import __version__
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.joints import CAMERA_ALIASES
-from kinrt_edge.runtime.units import UnitConversion, with_robot_units
+from kinrt_edge.core.units import UnitConversion, with_robot_units
 from kinrt_edge.serving.request import UNITS, parse_request
 
 log = logging.getLogger("kinrt_edge.serving")

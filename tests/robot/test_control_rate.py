@@ -45,7 +45,9 @@ def test_the_tables_rate_is_the_robots():
     table = table_at(20.0)
     assert resolve_control_hz(table, None, 20.0, "the bundle b", remote=False) == 20.0
     assert resolve_control_hz(table, 20.0, 20.0, "the policy server ws://x", remote=True) == 20.0  # repeated: fine
-    with pytest.raises(ConfigError, match=r"--control-hz 10 differs from the robot's rate, 20 Hz \(\[bus\] control_hz in motors-20.0.toml\)"):
+    with pytest.raises(
+        ConfigError, match=r"--control-hz 10 differs from the robot's rate, 20 Hz \(\[bus\] control_hz in motors-20.0.toml\)"
+    ):
         resolve_control_hz(table, 10.0, 10.0, "the bundle b", remote=False)  # even when the bundle agrees with it
     with pytest.raises(ConfigError, match=r"the bundle b runs at 30 Hz but the robot at 20 Hz \(\[bus\] control_hz in motors-20.0.toml\)"):
         resolve_control_hz(table, None, 30.0, "the bundle b", remote=False)
@@ -60,7 +62,9 @@ def test_a_table_without_a_rate_takes_control_hz_or_a_local_bundles_never_a_serv
     assert resolve_control_hz(table, 25.0, 25.0, "the policy server ws://x", remote=True) == 25.0
     with pytest.raises(ConfigError, match=r"the policy server ws://x runs at 25 Hz but the robot at 10 Hz \(--control-hz\)"):
         resolve_control_hz(table, 10.0, 25.0, "the policy server ws://x", remote=True)
-    with pytest.raises(ConfigError, match=r"sets no \[bus\] control_hz, and the rate of the policy server ws://x \(25 Hz\) is not the robot's"):
+    with pytest.raises(
+        ConfigError, match=r"sets no \[bus\] control_hz, and the rate of the policy server ws://x \(25 Hz\) is not the robot's"
+    ):
         resolve_control_hz(table, None, 25.0, "the policy server ws://x", remote=True)
     with pytest.raises(ConfigError, match=r"--control-hz 500 is outside 1..200 Hz"):
         resolve_control_hz(table, 500.0, 500.0, "the bundle b", remote=False)

@@ -22,13 +22,13 @@ from kinrt_edge.cli import app
 from kinrt_edge.core.joints import GRIPPER_INDICES, JOINT_NAMES
 from kinrt_edge.core.manifest import read_manifest
 from kinrt_edge.core.transforms import EPS, NormStats
+from kinrt_edge.core.units import UnitConversion, with_robot_units
 from kinrt_edge.robot.approach import plan_approach, run_approach
 from kinrt_edge.robot.calibration_store import robot_table_path
 from kinrt_edge.robot.can_robot import CanRobot
 from kinrt_edge.robot.run import load_robot_table
 from kinrt_edge.runtime.executor import ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
-from kinrt_edge.runtime.units import UnitConversion, with_robot_units
 from kinrt_edge.safety.layer import SafetyLayer
 
 HZ = 20.0
@@ -141,7 +141,8 @@ def test_a_degree_twin_drives_the_virtual_robot_to_the_radian_bundles_setpoints(
     raw = max(np.abs(joint_units(t) - joint_units(r)).max() for t, r, _, _ in safety.pairs)
     setpoints = max(np.abs(joint_units(t.targets) - joint_units(r.targets)).max() for _, _, t, r in safety.pairs)
     grippers = max(
-        np.abs(motor_radians(t.targets, table) - motor_radians(r.targets, table))[:, list(GRIPPER_INDICES)].max() for _, _, t, r in safety.pairs
+        np.abs(motor_radians(t.targets, table) - motor_radians(r.targets, table))[:, list(GRIPPER_INDICES)].max()
+        for _, _, t, r in safety.pairs
     )
     print(
         f"degree twin vs radian bundle over {len(safety.pairs)} chunks: policy actions {raw:.2e}, setpoints {setpoints:.2e} "

@@ -192,8 +192,13 @@ def table_without_rate(tmp_path):
 
 def test_a_table_without_a_rate_never_takes_the_servers_alone(tiny_policy, tmp_path, opened, table_without_rate):
     with misbehaving(tiny_policy) as url:
-        refused(url, tmp_path, opened, r"sets no \[bus\] control_hz.*set \[bus\] control_hz in the table or give --control-hz",
-                motors=table_without_rate)
+        refused(
+            url,
+            tmp_path,
+            opened,
+            r"sets no \[bus\] control_hz.*set \[bus\] control_hz in the table or give --control-hz",
+            motors=table_without_rate,
+        )
         output = io.StringIO()
         summaries = run(url, tmp_path, output=output, motors=table_without_rate, control_hz=20.0, dry_run=True)
     assert "opening (dry run, motors stay disabled) at 20 Hz" in output.getvalue() and summaries[0]["steps"] == 10

@@ -113,10 +113,16 @@ def test_from_rest_the_arms_reach_the_start_pose_and_follow_the_policy(
 
 
 def test_dry_run_prints_the_planned_approach_and_moves_nothing(tmp_path):
-    result = runner.invoke(app, ["run", "--robot", "virtual", "--dry-run", "--task", "pick_box", "--max-steps", "5", "--out", str(tmp_path)])
+    result = runner.invoke(
+        app, ["run", "--robot", "virtual", "--dry-run", "--task", "pick_box", "--max-steps", "5", "--out", str(tmp_path)]
+    )
     assert result.exit_code == 0, result.output
     text = result.output
-    assert "approach to the start pose (URDF home: the bundle records none)" in text and re.search(r"left_joint3: [+-]0\.0\d\d -> \+1\.900, peak 1\.50/s \(50% of the URDF's\)", text) and "of the URDF's" in text
+    assert (
+        "approach to the start pose (URDF home: the bundle records none)" in text
+        and re.search(r"left_joint3: [+-]0\.0\d\d -> \+1\.900, peak 1\.50/s \(50% of the URDF's\)", text)
+        and "of the URDF's" in text
+    )
     summary = json.loads((tmp_path / "robot_episode0.json").read_text())
     assert "reached_error" not in summary["approach"] and summary["approach"]["steps"] > 10
 

@@ -13,7 +13,7 @@ from serving_helpers import ALIASES, observation, serving
 
 from firmware_bridge.motor_table import MotorTable
 from kinrt_edge.core.joints import GRIPPER_INDICES, JOINT_NAMES
-from kinrt_edge.runtime.units import UnitConversion
+from kinrt_edge.core.units import UnitConversion
 from kinrt_edge.serving.diyrobot_wire import encode_array, frame
 
 

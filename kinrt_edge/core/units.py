@@ -35,7 +35,9 @@ MAX_RADIANS = 2 * math.pi
 
 def check_units(units: object, where: str = "units") -> str:
     if units not in UNITS:
-        raise ConfigError(f"{where} {units!r}: choose rad (arm joints in radians, grippers in metres) or deg (degrees, grippers as motor angle)")
+        raise ConfigError(
+            f"{where} {units!r}: choose rad (arm joints in radians, grippers in metres) or deg (degrees, grippers as motor angle)"
+        )
     return str(units)
 
 
@@ -108,7 +110,9 @@ def stats_in_robot_units(stats: NormStats, conversion: UnitConversion, positions
     f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
     spread = lambda width: (np.asarray(width, np.float64) + EPS) / f - EPS  # noqa: E731
     q01 = value(stats.q01)
-    return NormStats(f32(value(stats.mean)), f32(spread(stats.std)), f32(q01), f32(q01 + spread(np.asarray(stats.q99, np.float64) - stats.q01)))
+    return NormStats(
+        f32(value(stats.mean)), f32(spread(stats.std)), f32(q01), f32(q01 + spread(np.asarray(stats.q99, np.float64) - stats.q01))
+    )
 
 
 def with_robot_units(policy, table):
