@@ -27,14 +27,15 @@ import torch
 
 from export.model import KinRTPolicy
 from kinrt_edge.core.config import KinRTConfig
-from kinrt_edge.core.errors import KinRTError
+from kinrt_edge.core.contained_path import contained_path
+from kinrt_edge.core.errors import ExportError
 from kinrt_edge.core.transforms import NormStats
 
 LLM, IMG = "PaliGemma/llm", "PaliGemma/img"
 ENCODER = f"{IMG}/Transformer/encoderblock"
 
 
-class OpenpiImportError(KinRTError):
+class OpenpiImportError(ExportError):  # an export refused: caught as ExportError by whoever exports
     """An openpi / KinRT checkpoint this importer cannot map, or not such a checkpoint at all."""
 
 
@@ -190,7 +191,10 @@ def read_norm_stats(step: str | Path, asset_id: str | None = None) -> tuple[str,
                 f"{assets}: need exactly one assets/<asset_id>/norm_stats.json (found: {listed}); name one with --asset-id"
             )
         asset_id = found[0]
-    path = assets / asset_id / "norm_stats.json"
+    # the asset id names a folder under assets/: it (and any symlink in it) must stay inside the checkpoint
+    path = contained_path(
+        assets, f"{asset_id}/norm_stats.json", source=step, field="assets/<asset id>/norm_stats.json", error=OpenpiImportError
+    )
     try:
         stats = json.loads(path.read_text())["norm_stats"]
         state, actions = (

@@ -25,7 +25,9 @@ import torch
 
 from export.model import KinRTPolicy
 from export.openpi_checkpoint import OpenpiImportError, policy_from
+from kinrt_edge.core import json_fields as fields
 from kinrt_edge.core.config import KinRTConfig
+from kinrt_edge.core.contained_path import contained_path
 from kinrt_edge.core.transforms import NormStats
 
 PG = "paligemma_with_expert.paligemma"
@@ -45,6 +47,8 @@ GEMMA_VARIANTS = {
     "gemma_2b": (2048, 18, 16_384, 8, 1, 256),
     "gemma_2b_lora": (2048, 18, 16_384, 8, 1, 256),
 }
+# safetensors dtypes that widen to the model's float32 without loss; any other (int8, float64, bool) is refused
+WIDENED_EXACTLY = ("F32", "BF16", "F16")
 SO400M = (1152, 27, 4304, 16)  # openpi's SigLIP So400m/14 (models/siglip.py): width, depth, mlp, heads
 
 
@@ -57,7 +61,7 @@ class Layout:
 
 def read_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], Layout]:
     """The tensors by openpi PyTorch name (LeRobot's ``model.`` prefix stripped), and where they came from."""
-    from safetensors import SafetensorError
+    from safetensors import SafetensorError, safe_open
     from safetensors.numpy import load_file
 
     path = Path(path)
@@ -65,6 +69,18 @@ def read_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], Layout]:
     config_file = weights.parent / "config.json"
     try:
         config = json.loads(config_file.read_text()) if config_file.is_file() else {}
+    except (OSError, ValueError) as err:
+        raise OpenpiImportError(f"cannot read {config_file}: {type(err).__name__}: {err}") from None
+    fields.mapping(config, source=config_file, field="the whole file", error=OpenpiImportError)
+    try:
+        with safe_open(weights, "np") as f:  # the header only: a dtype the model does not have is refused, never cast
+            wrong = {name: dtype for name in f.keys() if (dtype := f.get_slice(name).get_dtype()) not in WIDENED_EXACTLY}
+        if wrong:
+            listed = ", ".join(f"{name} ({dtype})" for name, dtype in sorted(wrong.items())[:8])
+            raise OpenpiImportError(
+                f"{weights}: {len(wrong)} tensors have a dtype the model does not have: {listed}; "
+                f"expected {', '.join(WIDENED_EXACTLY)} (widened exactly to float32), never cast"
+            )
         tensors = load_file(weights)
     except (OSError, ValueError, SafetensorError) as err:
         raise OpenpiImportError(f"cannot read {weights}: {type(err).__name__}: {err}") from None
@@ -91,8 +107,7 @@ def infer_config(
     streams = {}
     for role, prefix in (("paligemma_variant", LANGUAGE), ("action_expert_variant", EXPERT)):
         variant = layout.config.get(role, "gemma_2b" if role == "paligemma_variant" else "gemma_300m")  # openpi's defaults
-        if variant not in GEMMA_VARIANTS:
-            raise OpenpiImportError(f"{layout.weights}: {role} {variant!r} is not one of openpi's: {', '.join(GEMMA_VARIANTS)}")
+        fields.text(variant, source=_config_file(layout), field=role, choices=GEMMA_VARIANTS, error=OpenpiImportError)
         width, _, mlp, heads, kv_heads, head_dim = GEMMA_VARIANTS[variant]
         found = need(f"{prefix}.layers.0.mlp.down_proj.weight").shape[0], need(f"{prefix}.layers.0.mlp.up_proj.weight").shape[0]
         if found != (width, mlp):  # the depth is counted, not taken from the variant: a shallower model still maps layer by layer
@@ -116,7 +131,8 @@ def infer_config(
         vit_heads = SO400M[3]
     tokens = need(f"{VISION}.embeddings.position_embedding.weight").shape[0]
     side = int(round(tokens**0.5))
-    horizon = int(layout.config.get("chunk_size", layout.config.get("action_horizon", 50)))
+    horizon_field = "chunk_size" if "chunk_size" in layout.config else "action_horizon"
+    horizon = config_int(layout, horizon_field, 50)  # a horizon of 2.5 is refused, never truncated to 2
     return KinRTConfig(
         image_size=side * patch.shape[2],
         patch_size=patch.shape[2],
@@ -130,7 +146,7 @@ def infer_config(
         num_kv_heads=kv_heads,
         head_dim=head_dim,
         mlp_dim=mlp,
-        max_tokens=max_tokens or int(layout.config.get("tokenizer_max_length", 48 if pi0 else 200)),  # openpi's max_token_len
+        max_tokens=max_tokens or config_int(layout, "tokenizer_max_length", 48 if pi0 else 200),  # openpi's max_token_len
         vocab_size=need(f"{PG}.lm_head.weight").shape[0],
         expert_width=expert_width,
         expert_mlp_dim=expert_mlp,
@@ -216,17 +232,28 @@ def read_norm_stats(layout: Layout, asset_id: str | None = None) -> tuple[str, N
         return openpi_stats(folder, asset_id)
     pipeline = folder / "policy_preprocessor.json"
     try:
-        steps = json.loads(pipeline.read_text())["steps"]
-        state_file = next(s["state_file"] for s in steps if s.get("registry_name") == "normalizer_processor")
+        document = json.loads(pipeline.read_text())
+    except (OSError, ValueError) as err:
+        raise OpenpiImportError(f"{pipeline}: no normalizer statistics found ({type(err).__name__}: {err})") from None
+    steps = fields.mapping(document, source=pipeline, field="the whole file", error=OpenpiImportError).get("steps")
+    if not isinstance(steps, list) or not all(isinstance(s, dict) for s in steps):
+        raise OpenpiImportError(f"{pipeline}: steps is {str(steps)[:80]!r}; expected a list of processor steps (JSON objects)")
+    normalizer = next((s for s in steps if s.get("registry_name") == "normalizer_processor"), None)
+    if normalizer is None:
+        raise OpenpiImportError(f"{pipeline}: no normalizer_processor step, so no normalizer statistics found")
+    # the state file is named by the checkpoint: it must be a file of this folder, never one elsewhere on the machine
+    state_file = contained_path(folder, normalizer.get("state_file"), source=pipeline, field="state_file", error=OpenpiImportError)
+    try:
+        from safetensors import SafetensorError
         from safetensors.numpy import load_file
 
-        stats = load_file(folder / state_file)
+        stats = load_file(state_file)
         parts = [
             NormStats(**{k: np.asarray(stats[f"{key}.{k}"], np.float32) for k in NormStats.FIELDS})
             for key in ("observation.state", "action")
         ]
-    except (OSError, ValueError, KeyError, StopIteration, TypeError) as err:
-        raise OpenpiImportError(f"{pipeline}: no normalizer statistics found ({type(err).__name__}: {err})") from None
+    except (OSError, ValueError, KeyError, TypeError, SafetensorError) as err:
+        raise OpenpiImportError(f"{state_file}: no normalizer statistics found ({type(err).__name__}: {err})") from None
     return "lerobot", parts[0], parts[1]
 
 
@@ -252,15 +279,28 @@ def _norm_mode(layout: Layout, default: str) -> str:
     """LeRobot says its normalization in config.json (pi0: MEAN_STD, pi0.5: QUANTILES by default); openpi's converter
     does not, so openpi's default for the architecture holds. State and actions must share one mode here."""
     mapping = layout.config.get("normalization_mapping") if layout.kind == "LeRobot" else None
+    if mapping is None:
+        return default
+    fields.mapping(mapping, source=_config_file(layout), field="normalization_mapping", error=OpenpiImportError)
     if not mapping:
         return default
-    modes = {mapping.get(part) for part in ("STATE", "ACTION")}
-    if len(modes) != 1 or (mode := modes.pop()) not in LEROBOT_NORM:
+    state, action = mapping.get("STATE"), mapping.get("ACTION")
+    if not isinstance(state, str) or state != action or state not in LEROBOT_NORM:
         raise OpenpiImportError(
-            f"{layout.weights}: normalization_mapping STATE {mapping.get('STATE')!r}, ACTION {mapping.get('ACTION')!r}: "
+            f"{_config_file(layout)}: normalization_mapping STATE {mapping.get('STATE')!r}, ACTION {mapping.get('ACTION')!r}: "
             f"this runtime normalizes state and actions alike, by {' or '.join(LEROBOT_NORM)}"
         )
-    return LEROBOT_NORM[mode]
+    return LEROBOT_NORM[state]
+
+
+def _config_file(layout: Layout) -> Path:
+    return layout.weights.parent / "config.json"
+
+
+def config_int(layout: Layout, field: str, default: int, maximum: int = 100_000) -> int:
+    """An integer field of ``config.json`` (a count, a length): >= 1, never a bool, a float or a string."""
+    value = layout.config.get(field, default)
+    return fields.integer(value, source=_config_file(layout), field=field, maximum=maximum, error=OpenpiImportError)
 
 
 def _depth(tensors: dict[str, np.ndarray], prefix: str) -> int:

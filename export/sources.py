@@ -104,7 +104,7 @@ def load_source(
         # LeRobot pads the state to max_state_dim before writing it into pi0.5's prompt (pi0 reads it through state_proj)
         if layout.kind == "LeRobot" and config.state_mode == "tokens":
             ckpt = _checkpoint(source, model, asset, state_stats, action_stats, action_mode)
-            ckpt.extra["source"]["prompt_state_dim"] = int(layout.config.get("max_state_dim", config.action_dim))
+            ckpt.extra["source"]["prompt_state_dim"] = torch_file.config_int(layout, "max_state_dim", config.action_dim, maximum=256)
             return ckpt
     return _checkpoint(source, model, asset, state_stats, action_stats, action_mode)
 
