@@ -171,10 +171,25 @@ def training_stats(dataset: DemoDataset, data_dir: Path, state: np.ndarray, rela
             f"{data_dir} carries no statistics of its own (a LeRobot dataset's meta/stats.json); train with --norm-stats computed"
         )
     absolute = ~np.asarray(delta_mask, dtype=bool)
+    use = {"state": np.ones(len(absolute), bool), "action": absolute}
+    for name, given in dataset.stats.items():  # refused here, where read, not later by export's check of the checkpoint
+        _check_dataset_stats(given, use[name], (dataset.stats_source or {}).get(name, f"{data_dir}: {name}"))
     return (
-        _dataset_stats(state_stats, dataset.stats.get("state"), np.ones(len(absolute), bool)),
-        _dataset_stats(action_stats, dataset.stats.get("action"), absolute),
+        _dataset_stats(state_stats, dataset.stats.get("state"), use["state"]),
+        _dataset_stats(action_stats, dataset.stats.get("action"), use["action"]),
     )
+
+
+def _check_dataset_stats(given: dict[str, np.ndarray], use: np.ndarray, where: str) -> None:
+    """The figures training takes from the dataset (``use``: the joints it takes them for) are finite, std > 0, q99 > q01."""
+    joints_of = lambda bad: np.flatnonzero(bad & use).tolist()  # noqa: E731
+    for k in NormStats.FIELDS:
+        if k in given and (bad := joints_of(~np.isfinite(given[k]))):
+            raise KinRTError(f"{where}.{k} holds NaN/inf at joints {bad}; expected finite statistics (or train with --norm-stats computed)")
+    if "std" in given and (bad := joints_of(given["std"] <= 0)):
+        raise KinRTError(f"{where}.std is <= 0 at joints {bad}; expected a spread > 0 (or train with --norm-stats computed)")
+    if "q01" in given and "q99" in given and (bad := joints_of(given["q99"] <= given["q01"])):
+        raise KinRTError(f"{where}: q99 <= q01 at joints {bad}; expected a range to normalize by (or train with --norm-stats computed)")
 
 
 def load_training_data(

@@ -200,6 +200,8 @@ class DemoDataset:
     # The dataset's own normalization statistics (name -> NormStats-like dict in the policy's joint order and units),
     # when its format carries them (LeRobot's meta/stats.json); this format has none: they are computed from the data.
     stats: dict[str, dict[str, np.ndarray]] | None = None
+    # where each of those came from, for errors: {"state": "<file>: <key>", "action": ...}
+    stats_source: dict[str, str] | None = None
 
     def __init__(self, root: str | os.PathLike, *, include_failed: bool = False, cache_episodes: int = 8):
         self.root = Path(root)

@@ -22,12 +22,15 @@ DIYRobot's recorder writes absolute degrees); ``deg`` and ``rad`` force it.
 from __future__ import annotations
 
 import json
+import string
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from firmware_bridge.motor_table import MotorTable
+from kinrt_edge.core import json_fields as fields
+from kinrt_edge.core.contained_path import contained_path
 from kinrt_edge.core.joints import CAMERA_ALIASES, CAMERA_NAMES, JOINT_NAMES, NUM_JOINTS
 from kinrt_edge.core.units import UnitConversion
 from kinrt_edge.data.dataset import DatasetError
@@ -40,6 +43,11 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 V21_EPISODES, V21_TASKS, V21_EPISODES_STATS = "meta/episodes.jsonl", "meta/tasks.jsonl", "meta/episodes_stats.jsonl"
 VERSIONS = ("v2.1", "v3.0")
+# info.json's path templates and the fields each may use, by version (v3.0's data files: DATA_PATH, as LeRobot writes)
+TEMPLATES = {
+    "v2.1": {"data_path": ("episode_chunk", "episode_index"), "video_path": ("episode_chunk", "video_key", "episode_index")},
+    "v3.0": {"video_path": ("video_key", "chunk_index", "file_index")},
+}
 UNITS = ("auto", "deg", "rad")
 IMAGE_DTYPES = ("video", "image")
 # Columns every LeRobot frame carries besides the features (LeRobot's DEFAULT_FEATURES).
@@ -96,22 +104,59 @@ def is_lerobot(root: Path) -> bool:
 
 
 def read_info(root: Path) -> dict:
+    """``meta/info.json``, each field this reader uses typed (one DatasetError naming the file, field, value and
+    what is expected); the path templates checked by a dry run, so a bad one is refused before any episode is read."""
     path = root / INFO_PATH
     try:
         info = json.loads(path.read_text())
-        version, features = info["codebase_version"], info["features"]
-        float(info["fps"])
-        info["data_path"]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+    except (OSError, ValueError) as err:
         raise DatasetError(f"{path} is not a LeRobot info.json ({type(err).__name__}: {err})") from None
+    check = dict(source=path, error=DatasetError)
+    fields.mapping(info, field="the whole file", **check)
+    for name in ("codebase_version", "features", "fps"):
+        if name not in info:
+            raise DatasetError(f"{path} is not a LeRobot info.json (it has no {name})")
+    version = fields.text(info["codebase_version"], field="codebase_version", **check)
     if version not in VERSIONS:
         raise DatasetError(
             f"{root} is a LeRobot {version} dataset; this reader takes {' and '.join(VERSIONS)} "
             "(convert it with LeRobot's converter to v3.0)"
         )
-    if not isinstance(features, dict):
-        raise DatasetError(f"{path}: features is not a mapping")
+    fields.number(info["fps"], field="fps", **check)
+    fields.integer(info.get("chunks_size", 1000), field="chunks_size", **check)
+    for key, feature in fields.mapping(info["features"], field="features", **check).items():
+        fields.mapping(feature, field=f"features.{key}", **check)
+        fields.text(feature.get("dtype"), field=f"features.{key}.dtype", **check)
+        shape = feature.get("shape", [])
+        if not isinstance(shape, list) or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in shape):
+            raise DatasetError(f"{path}: features.{key}.shape is {str(shape)[:80]!r}; expected a list of integers >= 1")
+    if version == "v2.1" and "data_path" not in info:
+        raise DatasetError(f"{path} is not a LeRobot v2.1 info.json (it has no data_path)")
+    for name in TEMPLATES[version]:
+        if name in info or name == "video_path" and version == "v3.0":
+            dry_run = {k: "observation.images.cam" if k == "video_key" else 0 for k in TEMPLATES[version][name]}
+            template_path(root, info, name, **dry_run)
     return info
+
+
+def template_path(root: Path, info: dict, name: str, **values) -> Path:
+    """The file ``info.json``'s template ``name`` (data_path, video_path) gives for ``values``, inside ``root``.
+    Only plain fields of ``values`` may appear (no ``{0}``, no attribute or index access); the path must stay in the
+    dataset folder, no symlink leading out."""
+    source = root / INFO_PATH
+    template = info.get(name, VIDEO_PATH if name == "video_path" else None)  # v3.0 may leave LeRobot's default implied
+    expected = f"a path template with fields among {{{'}, {'.join(values)}}}"
+    if not isinstance(template, str):
+        raise DatasetError(f"{source}: {name} is {str(template)[:80]!r}; expected {expected}")
+    try:
+        used = [field for _, field, _, _ in string.Formatter().parse(template) if field is not None]
+        unknown = [field for field in used if field not in values]
+        relative = None if unknown else template.format(**values)
+    except (ValueError, KeyError, IndexError, AttributeError, TypeError) as err:
+        raise DatasetError(f"{source}: {name} {template!r} is not a path template ({err}); expected {expected}") from None
+    if unknown:
+        raise DatasetError(f"{source}: {name} {template!r} names {{{unknown[0]}}}; expected {expected}")
+    return contained_path(root, relative, source=source, field=name, error=DatasetError)
 
 
 def _describe(features: dict) -> str:
@@ -170,13 +215,22 @@ def resolve_keys(info: dict, keys: LeRobotKeys, root: Path) -> ResolvedKeys:
     )
 
 
-def to_policy_stats(stats: dict, keys: ResolvedKeys) -> dict[str, dict[str, np.ndarray]]:
-    """The dataset's statistics of state and action, in radians: {"state"|"action": {mean, std, min, max[, q01, q99]}}."""
+def to_policy_stats(stats: dict, keys: ResolvedKeys, source: Path | str = STATS_PATH) -> dict[str, dict[str, np.ndarray]]:
+    """The dataset's statistics of state and action, in radians: {"state"|"action": {mean, std, min, max[, q01, q99]}}.
+    Each entry read must be numbers (a string or a ragged list is one DatasetError naming ``source``, key and field);
+    whether they are finite is checked where they are used (`train --norm-stats dataset`), which names them too."""
     out = {}
+    fields.mapping(stats, source=source, field="the whole file", error=DatasetError)
     for name, key in (("state", keys.state), ("action", keys.action)):
         entry = stats.get(key)
         if not entry:
             continue
+        fields.mapping(entry, source=source, field=key, error=DatasetError)
+        for k, v in entry.items():
+            try:
+                np.asarray(v, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise DatasetError(f"{source}: {key}.{k} is {str(v)[:80]!r}; expected a list of numbers") from None
         # mean, quantiles and extremes convert as values; std (a spread) only scales, never shifted
         factor = keys.conversion.factor
         converted = {

@@ -20,6 +20,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from kinrt_edge.core import json_fields as fields
 from kinrt_edge.core.joints import CAMERA_NAMES
 from kinrt_edge.core.tasks import DEMO_PROMPTS, PROMPTS
 from kinrt_edge.core.transforms import resize_with_pad
@@ -32,15 +33,31 @@ MAX_RADIANS = 2 * np.pi + 0.5  # a joint beyond this read as radians was most li
 
 
 def _vectors(table: pa.Table, key: str, path: Path) -> np.ndarray:
+    """One row of numbers per frame, all of one length: a null row, a null value or a ragged row is one DatasetError."""
     column = table.column(key).combine_chunks()
-    if pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or pa.types.is_large_list(column.type):
-        values = column.flatten().to_numpy(zero_copy_only=False)
-        return values.reshape(len(column), -1).astype(np.float64)
-    raise DatasetError(f"{path}: column {key!r} is {column.type}, expected a list of numbers per frame")
+    if not (pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or pa.types.is_large_list(column.type)):
+        raise DatasetError(f"{path}: column {key!r} is {column.type}, expected a list of numbers per frame")
+    if not (pa.types.is_integer(column.type.value_type) or pa.types.is_floating(column.type.value_type)):
+        raise DatasetError(f"{path}: column {key!r} is {column.type}, expected a list of numbers per frame")
+    if column.null_count:
+        raise DatasetError(f"{path}: column {key!r} has {column.null_count} null rows; expected a list of numbers per frame")
+    values = column.flatten()
+    if values.null_count:
+        raise DatasetError(f"{path}: column {key!r} holds {values.null_count} null values; expected numbers")
+    lengths = set(pc.list_value_length(column).to_pylist())
+    if len(lengths) > 1:
+        raise DatasetError(f"{path}: column {key!r} has rows of {sorted(lengths)} values; expected one length for every frame")
+    return values.to_numpy(zero_copy_only=False).reshape(len(column), -1).astype(np.float64)
 
 
 def _scalar(table: pa.Table, key: str) -> np.ndarray:
     return table.column(key).to_numpy()
+
+
+def _flag(value, source: Path, field: str) -> bool:
+    if not isinstance(value, bool):
+        raise DatasetError(f"{source}: {field} is {str(value)[:80]!r}; expected true or false")
+    return value
 
 
 class LeRobotDemoDataset(DemoDataset):
@@ -70,7 +87,9 @@ class LeRobotDemoDataset(DemoDataset):
         episodes, self._locations = self._read_episodes()
         meta = DatasetMeta(control_hz=float(self.info["fps"]), image_size=int(image_size or 0), cameras=CAMERA_NAMES)
         self._show(meta, episodes, include_failed, cache_episodes)
-        self.stats = fmt.to_policy_stats(self._read_stats(), self.keys) or None
+        stats, source = self._read_stats()
+        self.stats = fmt.to_policy_stats(stats, self.keys, source) or None
+        self.stats_source = {"state": f"{source}: {self.keys.state}", "action": f"{source}: {self.keys.action}"}
 
     # ------------------------------------------------------------------------------------------------ metadata
 
@@ -94,7 +113,10 @@ class LeRobotDemoDataset(DemoDataset):
 
     def _read_tasks(self) -> dict[int, str]:
         if self.version == "v2.1":
-            return {int(t["task_index"]): str(t["task"]) for t in self._jsonl(fmt.V21_TASKS)}
+            source = self.root / fmt.V21_TASKS
+            rows = [fields.mapping(t, source=source, field="a line", error=DatasetError) for t in self._jsonl(fmt.V21_TASKS)]
+            check = dict(source=source, minimum=0, error=DatasetError)
+            return {fields.integer(t.get("task_index"), field="task_index", **check): str(t.get("task", "")) for t in rows}
         table = self._parquet(fmt.TASKS_PATH)
         text = next((n for n in table.column_names if n != "task_index"), None)  # "task" or pandas' index column
         if text is None or "task_index" not in table.column_names:
@@ -102,35 +124,49 @@ class LeRobotDemoDataset(DemoDataset):
         return dict(zip(map(int, _scalar(table, "task_index")), map(str, table.column(text).to_pylist())))
 
     def _read_episodes(self) -> tuple[list[EpisodeInfo], dict[int, dict]]:
-        rows = self._jsonl(fmt.V21_EPISODES) if self.version == "v2.1" else self._v30_episode_rows()
+        if self.version == "v2.1":
+            source = self.root / fmt.V21_EPISODES
+            rows = [(source, row) for row in self._jsonl(fmt.V21_EPISODES)]
+        else:
+            rows = self._v30_episode_rows()
         episodes, locations = [], {}
-        chunks_size = int(self.info.get("chunks_size", 1000))
-        for row in sorted(rows, key=lambda r: int(r["episode_index"])):
-            index = int(row["episode_index"])
-            tasks = list(row.get("tasks") or [])
-            prompt = str(tasks[0]) if tasks else ""
+        chunks_size = self.info.get("chunks_size", 1000)  # typed by read_info
+        for source, row in rows:  # each field this reader uses, typed: one error naming the file, field and value
+            fields.mapping(row, source=source, field="an episode row", error=DatasetError)
+            check = dict(source=source, error=DatasetError)
+            index = fields.integer(row.get("episode_index"), field="episode_index", minimum=0, **check)
+            length = fields.integer(row.get("length"), field=f"episode {index}'s length", **check)
+            tasks = row.get("tasks") or []
+            if not isinstance(tasks, list) or not all(isinstance(t, str) for t in tasks):
+                raise DatasetError(f"{source}: episode {index}'s tasks is {str(tasks)[:80]!r}; expected a list of strings")
+            prompt = tasks[0] if tasks else ""
             if self.version == "v2.1":
-                location = {"data": self.info["data_path"].format(episode_chunk=index // chunks_size, episode_index=index)}
+                path = fmt.template_path(self.root, self.info, "data_path", episode_chunk=index // chunks_size, episode_index=index)
+                data = str(path.relative_to(self.root.resolve()))
             else:
-                location = {"data": fmt.DATA_PATH.format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))}
-            location["row"] = row
+                chunk, file = (
+                    fields.integer(row.get(f"data/{k}"), field=f"data/{k}", minimum=0, **check) for k in ("chunk_index", "file_index")
+                )
+                data = fmt.DATA_PATH.format(chunk_index=chunk, file_index=file)
+            location = {"data": data, "row": row}
             locations[index] = location
+            seed, success = row.get("kinrt/seed"), row.get("kinrt/success")
             episodes.append(
                 EpisodeInfo(
                     index=index,
                     file=location["data"],
                     task=str(row.get("kinrt/task") or _TASK_OF_PROMPT.get(prompt, prompt)),
                     prompt=prompt,
-                    seed=int(row["kinrt/seed"]) if row.get("kinrt/seed") is not None else index,
-                    success=bool(row["kinrt/success"]) if row.get("kinrt/success") is not None else True,
-                    num_frames=int(row["length"]),
+                    seed=index if seed is None else fields.integer(seed, field="kinrt/seed", minimum=-(2**63), **check),
+                    success=True if success is None else _flag(success, source, "kinrt/success"),
+                    num_frames=length,
                 )
             )
         if not episodes:
             raise DatasetError(f"{self.root} lists no episodes")
-        return episodes, locations
+        return sorted(episodes, key=lambda e: e.index), locations
 
-    def _v30_episode_rows(self) -> list[dict]:
+    def _v30_episode_rows(self) -> list[tuple[Path, dict]]:
         files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         if not files:
             raise DatasetError(f"{self.root} is a LeRobot v3.0 dataset without meta/episodes/chunk-*/file-*.parquet; it is incomplete")
@@ -138,19 +174,27 @@ class LeRobotDemoDataset(DemoDataset):
         for path in files:
             table = self._parquet(path.relative_to(self.root))
             table = table.select([n for n in table.column_names if not n.startswith("stats/")])  # the stats: meta/stats.json
-            rows += table.to_pylist()
+            rows += [(path, row) for row in table.to_pylist()]
         return rows
 
-    def _read_stats(self) -> dict:
+    def _read_stats(self) -> tuple[dict, Path]:
+        """The dataset's statistics as stored, and the file they came from."""
         path = self.root / fmt.STATS_PATH
         if path.is_file():
             try:
-                return json.loads(path.read_text())
-            except json.JSONDecodeError as err:
+                return json.loads(path.read_text()), path
+            except (json.JSONDecodeError, UnicodeDecodeError) as err:
                 raise DatasetError(f"{path} is malformed ({err})") from None
-        if self.version == "v2.1" and (self.root / fmt.V21_EPISODES_STATS).is_file():
-            return fmt.aggregate_episode_stats([e.get("stats", {}) for e in self._jsonl(fmt.V21_EPISODES_STATS)])
-        return {}
+        pooled = self.root / fmt.V21_EPISODES_STATS
+        if self.version == "v2.1" and pooled.is_file():
+            per_episode = [
+                fields.mapping(e, source=pooled, field="a line", error=DatasetError) for e in self._jsonl(fmt.V21_EPISODES_STATS)
+            ]
+            try:
+                return fmt.aggregate_episode_stats([e.get("stats", {}) for e in per_episode]), pooled
+            except (TypeError, ValueError, AttributeError, IndexError) as err:
+                raise DatasetError(f"{pooled}: the per-episode statistics are not numbers of one shape ({err})") from None
+        return {}, path
 
     # ------------------------------------------------------------------------------------------------ episodes
 
@@ -222,16 +266,16 @@ class LeRobotDemoDataset(DemoDataset):
 
     def _video_frames(self, key: str, info: EpisodeInfo, row: dict, fit) -> np.ndarray:
         if self.version == "v2.1":
-            chunk = info.index // int(self.info.get("chunks_size", 1000))
-            path = self.root / self.info["video_path"].format(episode_chunk=chunk, video_key=key, episode_index=info.index)
+            chunk = info.index // self.info.get("chunks_size", 1000)
+            path = fmt.template_path(self.root, self.info, "video_path", episode_chunk=chunk, video_key=key, episode_index=info.index)
             start, end = 0.0, None
         else:
             try:
                 chunk, file = int(row[f"videos/{key}/chunk_index"]), int(row[f"videos/{key}/file_index"])
                 start, end = float(row[f"videos/{key}/from_timestamp"]), float(row[f"videos/{key}/to_timestamp"])
-            except (KeyError, TypeError) as err:
+            except (KeyError, TypeError, ValueError) as err:
                 raise DatasetError(f"{self.root}: episode {info.index} does not say where its {key!r} video is ({err})") from None
-            path = self.root / self.info.get("video_path", fmt.VIDEO_PATH).format(video_key=key, chunk_index=chunk, file_index=file)
+            path = fmt.template_path(self.root, self.info, "video_path", video_key=key, chunk_index=chunk, file_index=file)
         try:
             return read_video(path, start, end, transform=fit)
         except VideoError as err:
