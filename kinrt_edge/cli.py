@@ -35,6 +35,7 @@ from kinrt_edge.cli_support import (
     task_list,
     thread_count,
 )
+from kinrt_edge.core.api_key import API_KEY_ENV
 from kinrt_edge.core.errors import BundleError, KinRTError
 from kinrt_edge.core.tasks import TASK_NAMES
 
@@ -265,6 +266,9 @@ def run(
     policy_timeout: float = typer.Option(
         2.0, min=0.05, help="Robot with --policy: seconds a server answer may take before the robot is stopped and parked."
     ),
+    api_key: Optional[str] = typer.Option(
+        None, envvar=API_KEY_ENV, show_envvar=True, help="Robot with --policy: the server's API key (kinrt-edge serve --api-key)."
+    ),
     start_pose: str = typer.Option(
         "bundle",
         help="Robot: where the arms go before the policy's first chunk: 'bundle' (the pose its demonstrations start from; "
@@ -305,6 +309,7 @@ def run(
             out_dir=out,
             policy=policy,
             policy_timeout_s=policy_timeout,
+            api_key=api_key,
             start_pose=start_pose,
             max_rejected_chunks=max_rejected_chunks,
         )
@@ -343,7 +348,8 @@ def run(
 def serve_cmd(
     bundle: Optional[Path] = typer.Argument(None, help="Bundle folder (default: the embedded one)."),
     host: str = typer.Option(
-        "0.0.0.0", help="Address to listen on: 0.0.0.0 every interface (as openpi's server), 127.0.0.1 this machine only."
+        "127.0.0.1",
+        help="Address to listen on: 127.0.0.1 this machine only; 0.0.0.0 every interface (as openpi's server; give --api-key).",
     ),
     port: int = typer.Option(8000, min=0, max=65535, help="TCP port (8000 as openpi; 0 picks a free one)."),
     protocol: ServeProtocol = typer.Option(
@@ -358,11 +364,19 @@ def serve_cmd(
         None, help="Motor table whose gripper scale maps finger travel to motor angle (default: the shipped one)."
     ),
     threads: Optional[int] = typer.Option(None, min=1, callback=thread_count, help="ONNX Runtime intra-op threads (default: all cores)."),
+    api_key: Optional[str] = typer.Option(
+        None,
+        envvar=API_KEY_ENV,
+        show_envvar=True,
+        help="Clients must give this key: openpi's header 'Authorization: Api-Key KEY' (openpi-client's api_key=), or the "
+        'TCP protocol\'s first message {"cmd": "auth", "api_key": KEY}.',
+    ),
 ):
     """Serve a policy to remote robots: openpi's websocket protocol (an unmodified openpi-client works) or the DIYRobot's TCP one."""
     from kinrt_edge.serving.serve import ServeOptions, serve
 
-    serve(bundle, ServeOptions(host=host, port=port, protocol=protocol, units=units, motors=motors, threads=threads), console)
+    options = ServeOptions(host=host, port=port, protocol=protocol, units=units, motors=motors, threads=threads, api_key=api_key)
+    serve(bundle, options, console)
 
 
 @app.command("calibrate")

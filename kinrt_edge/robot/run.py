@@ -70,6 +70,7 @@ class RobotRunOptions:
     out_dir: Path = Path("runs")
     policy: str | None = None  # ws://HOST:PORT: inference on a policy server (kinrt-edge serve, openpi's); None: the bundle here
     policy_timeout_s: float = 2.0  # a remote answer later than this stops and parks the robot
+    api_key: str | None = None  # the policy server's (kinrt_edge/core/api_key.py)
     start_pose: str = "bundle"  # where the approach takes the arms before each episode: bundle, rest or a JSON file
     max_rejected_chunks: int | None = 3  # rejected chunks in a row that end an episode (None: never)
 
@@ -205,7 +206,7 @@ def open_remote_policy(options: RobotRunOptions, prompt: str, bundle_manifest, t
     """Connect to the policy server and run one inference on a blank observation, so that an unreachable server, a
     policy that does not fit or a prompt it refuses is found before the robot opens, not with the motors enabled.
     ``table``: the robot's (calibrated) table, whose gripper scale converts a server's degrees."""
-    policy = RemotePolicy(options.policy, options.policy_timeout_s, bundle_manifest, table=table)
+    policy = RemotePolicy(options.policy, options.policy_timeout_s, bundle_manifest, table=table, api_key=options.api_key)
     try:
         m = policy.manifest
         blank = {name: np.zeros((m.image_size, m.image_size, 3), np.uint8) for name in m.camera_names}

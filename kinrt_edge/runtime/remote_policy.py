@@ -25,6 +25,7 @@ from websockets.protocol import State
 from websockets.sync.client import connect
 
 from firmware_bridge.motor_table import MotorTable
+from kinrt_edge.core.api_key import API_KEY_ENV, authorization_header, check_api_key
 from kinrt_edge.core.errors import ConfigError, KinRTError, ObservationError, RemotePolicyError
 from kinrt_edge.core.joints import CAMERA_ALIASES
 from kinrt_edge.core.units import UnitConversion
@@ -88,10 +89,12 @@ class RemoteOutput:
 
 
 class RemotePolicy:
-    def __init__(self, url: str, timeout_s: float = 2.0, bundle_manifest=None, table: MotorTable | None = None):
+    def __init__(self, url: str, timeout_s: float = 2.0, bundle_manifest=None, table: MotorTable | None = None, api_key: str | None = None):
+        """``api_key``: sent as openpi-client sends it (kinrt_edge/core/api_key.py); None: no Authorization header."""
         if not url.startswith(("ws://", "wss://")):
             raise KinRTError(f"--policy {url}: give the server as ws://HOST:PORT (kinrt-edge serve, or an openpi policy server)")
         self.url, self.timeout_s = url, float(timeout_s)
+        api_key = check_api_key(api_key)
         self._error: KinRTError | None = None
         try:
             # keepalive pings notice a link that died without closing (a pulled cable) within a ping period + timeout
@@ -105,8 +108,16 @@ class RemotePolicy:
                 ping_timeout=self.timeout_s,
                 close_timeout=1.0,  # closing a dead link must not stall the control loop
                 legacy=True,  # a connection held for the whole run, not a `with` block
+                additional_headers=None if api_key is None else authorization_header(api_key),
             )
             metadata = unpackb(self._ws.recv(timeout=self.timeout_s))
+        except websockets.InvalidStatus as err:
+            if err.response.status_code != 401:
+                raise RemotePolicyError(f"the policy server at {url} refused the connection (HTTP {err.response.status_code})") from None
+            sent = "refused the API key it was sent" if api_key is not None else "needs an API key"
+            raise RemotePolicyError(
+                f"the policy server at {url} {sent} (HTTP 401): give the key it serves with as --api-key KEY (or ${API_KEY_ENV})"
+            ) from None
         except (
             OSError,
             TimeoutError,

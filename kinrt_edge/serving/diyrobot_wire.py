@@ -8,6 +8,7 @@ a JPEG or PNG file (the DIYRobot's client sends JPEG). Requests and replies::
     {"cmd": "predict", "obs": {"images": {"cam_high": ..., ...}, "state": [14 numbers], "prompt": "..."}}
         -> {"ok": true, "actions": {"__numpy_array__": ...} (H, 14), "expert", "router_probs", "server_timing", ...}
     {"cmd": "metadata"} -> {"ok": true, "metadata": {...}}     {"cmd": "ping"} -> {"ok": true}
+    {"cmd": "auth", "api_key": "..."} -> {"ok": true}   (first, when the server has a key: tcp_server.py)
     anything that cannot be served -> {"ok": false, "error": "<what is wrong>"}
 """
 

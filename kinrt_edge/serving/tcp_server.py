@@ -3,6 +3,11 @@
 Every request gets one reply, in order; a bad request gets ``{"ok": false, "error": ...}`` and the connection goes
 on. Only a frame longer than ``max_message_bytes`` ends its connection (after the error reply): its body is never
 read, so the stream cannot be resynchronized.
+
+With an API key (``serve --api-key``, kinrt_edge/core/api_key.py) a connection's first message must be
+``{"cmd": "auth", "api_key": "KEY"}``, answered ``{"ok": true}``; any other first message (another key, another cmd, a
+frame over 64 KiB, not JSON) gets ``{"ok": false, "error": ...}`` and the connection is closed. Without a key, "auth"
+is answered ``{"ok": true}`` too, so one client works with both.
 """
 
 from __future__ import annotations
@@ -11,19 +16,22 @@ import asyncio
 import logging
 import time
 
+from kinrt_edge.core.api_key import key_matches
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.serving.diyrobot_wire import HEADER, decode_observation, frame, parse_message
 from kinrt_edge.serving.service import PolicyService, RequestError
 from kinrt_edge.serving.websocket_server import DEFAULT_MAX_MESSAGE_BYTES
 
 log = logging.getLogger("kinrt_edge.serving")
+AUTH_MESSAGE_BYTES = 64 << 10  # a client that has not given the key cannot make the server read more than this
+NEEDS_KEY = 'this server needs its API key: send {"cmd": "auth", "api_key": "..."} first'
 
 
 class TcpPolicyServer:
     protocol = "diyrobot-tcp"
 
-    def __init__(self, service: PolicyService, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
-        self.service, self.max_message_bytes = service, max_message_bytes
+    def __init__(self, service: PolicyService, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, api_key: str | None = None):
+        self.service, self.max_message_bytes, self.api_key = service, max_message_bytes, api_key
         self._server: asyncio.Server | None = None
         self._writers: set[asyncio.StreamWriter] = set()
 
@@ -38,14 +46,25 @@ class TcpPolicyServer:
                 writer.close()
             await self._server.wait_closed()
 
+    def _gives_the_key(self, body: bytes) -> bool:
+        try:
+            message = parse_message(body)
+        except ObservationError:
+            return False
+        return message["cmd"] == "auth" and key_matches(message.get("api_key"), self.api_key)
+
     async def _reply(self, message: dict) -> dict:
         cmd = message["cmd"]
         if cmd == "ping":
             return {"ok": True}
+        if cmd == "auth":  # again on a connection that gave the key, or on a server without one
+            if self.api_key is not None and not key_matches(message.get("api_key"), self.api_key):
+                raise RequestError("that is not this server's API key")
+            return {"ok": True}
         if cmd == "metadata":
             return {"ok": True, "metadata": self.service.metadata}
         if cmd != "predict":
-            raise RequestError(f'unknown cmd {cmd!r}; send "predict", "metadata" or "ping"')
+            raise RequestError(f'unknown cmd {cmd!r}; send "predict", "metadata", "ping" or "auth"')
         if "obs" not in message:
             raise RequestError('"predict" needs "obs": {"images": ..., "state": ..., "prompt": ...}')
         return {"ok": True, **await self.service.infer_async(decode_observation(message["obs"]))}
@@ -53,6 +72,7 @@ class TcpPolicyServer:
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._writers.add(writer)
         prev_total_ms = None
+        authenticated = self.api_key is None
         try:
             while True:
                 try:
@@ -60,12 +80,21 @@ class TcpPolicyServer:
                 except asyncio.IncompleteReadError:
                     return  # the client hung up between messages
                 start = time.perf_counter()
-                if length > self.max_message_bytes:
-                    error = f"a message of {length} bytes is over this server's limit of {self.max_message_bytes}; closing"
-                    writer.write(frame({"ok": False, "error": error}))
+                limit = self.max_message_bytes if authenticated else AUTH_MESSAGE_BYTES
+                if length > limit:
+                    error = f"a message of {length} bytes is over this server's limit of {limit}"
+                    writer.write(frame({"ok": False, "error": f"{error}{'' if authenticated else f' ({NEEDS_KEY})'}; closing"}))
                     await writer.drain()
                     return
                 body = await reader.readexactly(length)
+                if not authenticated:
+                    authenticated = self._gives_the_key(body)
+                    writer.write(frame({"ok": True} if authenticated else {"ok": False, "error": f"{NEEDS_KEY}; closing"}))
+                    await writer.drain()
+                    if authenticated:
+                        continue
+                    log.warning("refused a connection from %s: no valid API key", writer.get_extra_info("peername"))
+                    return
                 try:
                     reply = await self._reply(parse_message(body))
                 except (ObservationError, RequestError) as err:

@@ -2,7 +2,10 @@
 
     connect ws://HOST:PORT        <- the metadata map (msgpack), once
     -> observation (msgpack-numpy) <- {"actions": (H, D), ..., "server_timing": {"infer_ms", "prev_total_ms" after the first}}
-    GET /healthz                  <- 200 "OK" (plain HTTP, no websocket)
+    GET /healthz                  <- 200 "OK" (plain HTTP, no websocket, no key needed)
+
+With an API key (``serve --api-key``, kinrt_edge/core/api_key.py) a handshake without the header
+``Authorization: Api-Key KEY``, or with another key, is answered HTTP 401 and never becomes a websocket.
 
 A request that cannot be served is answered with one text frame ``"error: <what is wrong>"`` (openpi-client raises it
 as a RuntimeError) and the connection stays open for the next one; openpi's own server closes it instead. A message
@@ -19,6 +22,7 @@ import time
 import websockets
 from websockets.asyncio.server import Server, ServerConnection, serve
 
+from kinrt_edge.core.api_key import SCHEME, authorization_matches
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
 from kinrt_edge.serving.service import PolicyService, RequestError
@@ -27,25 +31,30 @@ log = logging.getLogger("kinrt_edge.serving")
 DEFAULT_MAX_MESSAGE_BYTES = 64 << 20  # four 640x480 cameras in a request are under 4 MiB
 
 
-def _health_check(connection: ServerConnection, request):
-    if request.path == "/healthz":
-        return connection.respond(http.HTTPStatus.OK, "OK\n")
-    return None  # anything else: the websocket handshake
-
-
 class WebsocketPolicyServer:
     protocol = "openpi"
 
-    def __init__(self, service: PolicyService, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
-        self.service, self.max_message_bytes = service, max_message_bytes
+    def __init__(self, service: PolicyService, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, api_key: str | None = None):
+        self.service, self.max_message_bytes, self.api_key = service, max_message_bytes, api_key
         self._server: Server | None = None
 
     async def start(self, host: str, port: int) -> int:
         """Listen; returns the port (0 picks a free one)."""
         self._server = await serve(
-            self._handle, host, port, compression=None, max_size=self.max_message_bytes, process_request=_health_check
+            self._handle, host, port, compression=None, max_size=self.max_message_bytes, process_request=self._process_request
         )
         return self._server.sockets[0].getsockname()[1]
+
+    def _process_request(self, connection: ServerConnection, request):
+        """Before the handshake: the health check, and the API key (None: go on with the handshake)."""
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.api_key is not None and not authorization_matches(request.headers.get_all("Authorization"), self.api_key):
+            log.warning("refused a handshake from %s: no valid API key", connection.remote_address)
+            response = connection.respond(http.HTTPStatus.UNAUTHORIZED, f"this server needs the header 'Authorization: {SCHEME} KEY'\n")
+            response.headers["WWW-Authenticate"] = SCHEME
+            return response
+        return None
 
     async def stop(self) -> None:
         if self._server is not None:

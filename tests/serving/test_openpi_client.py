@@ -82,3 +82,33 @@ def test_an_unmodified_openpi_client_gets_the_policys_actions(openpi_python, tin
         np.testing.assert_allclose(np.array(actions), local.actions, atol=1e-6)
     assert out["timing"] == [["infer_ms", "queue_ms"], ["infer_ms", "prev_total_ms", "queue_ms"]]
     assert out["error"].startswith("Error in inference server:") and "missing keys ['images']" in out["error"]
+
+
+KEYED_CLIENT = textwrap.dedent(
+    """
+    import json, sys
+    import websockets
+    from openpi_client import websocket_client_policy
+
+    port, key = int(sys.argv[1]), sys.argv[2]
+    refused = {}
+    for name, api_key in (("without", None), ("wrong", key + "x")):
+        try:
+            websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=port, api_key=api_key)
+        except websockets.InvalidStatus as err:
+            refused[name] = err.response.status_code
+    policy = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=port, api_key=key)
+    print(json.dumps({"refused": refused, "server": policy.get_server_metadata()["server"]}))
+    """
+)
+
+
+def test_openpi_clients_api_key_is_what_a_keyed_server_takes(openpi_python, tiny_policy, tmp_path):
+    (tmp_path / "client.py").write_text(KEYED_CLIENT)
+    with serving(tiny_policy, api_key="openpi-Key.42") as port:
+        run = subprocess.run(
+            [str(openpi_python), str(tmp_path / "client.py"), str(port), "openpi-Key.42"], capture_output=True, text=True, timeout=120
+        )
+    assert run.returncode == 0, run.stderr[-3000:]
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    assert out == {"refused": {"without": 401, "wrong": 401}, "server": "kinrt-edge"}
