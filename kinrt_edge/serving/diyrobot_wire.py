@@ -9,6 +9,9 @@ a JPEG or PNG file (the DIYRobot's client sends JPEG). Requests and replies::
         -> {"ok": true, "actions": {"__numpy_array__": ...} (H, 14), "expert", "router_probs", "server_timing", ...}
     {"cmd": "metadata"} -> {"ok": true, "metadata": {...}}     {"cmd": "ping"} -> {"ok": true}
     anything that cannot be served -> {"ok": false, "error": "<what is wrong>"}
+
+Nothing is decoded before it is bounded: the message's JSON tokens and depth (``json_bounds``), an array's declared
+shape (``array_bounds``), an image file's declared width and height (``image_header``).
 """
 
 from __future__ import annotations
@@ -22,6 +25,9 @@ import cv2
 import numpy as np
 
 from kinrt_edge.core.errors import ObservationError
+from kinrt_edge.runtime.array_bounds import MAX_IMAGE_SIDE, checked_shape
+from kinrt_edge.serving.image_header import image_size
+from kinrt_edge.serving.json_bounds import check_json_bounds
 
 HEADER = struct.Struct(">I")
 ARRAY_TAG = "__numpy_array__"
@@ -53,12 +59,9 @@ def decode_array(obj: dict, key: str) -> np.ndarray:
     except (TypeError, ValueError, binascii.Error):
         raise ObservationError(f"{key}: an array needs a numpy 'dtype' and base64 'data', got dtype {obj.get('dtype')!r}") from None
     shape = obj.get("shape")
-    if (
-        dtype.kind not in JSON_KINDS
-        or not isinstance(shape, list)
-        or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)
-    ):
-        raise ObservationError(f"{key}: an array needs a numeric dtype and a list of sizes as shape, got {dtype} {shape!r}")
+    if dtype.kind not in JSON_KINDS or not isinstance(shape, list):
+        raise ObservationError(f"{key}: an array needs a numeric dtype and a list of sizes as shape, got {dtype} {shape!r}"[:300])
+    shape = checked_shape(shape, key)
     if int(np.prod(shape, dtype=object)) * dtype.itemsize != len(data):
         raise ObservationError(
             f"{key}: an array of shape {tuple(shape)} and dtype {dtype} needs {int(np.prod(shape)) * dtype.itemsize} bytes, got {len(data)}"
@@ -72,7 +75,14 @@ def decode_image_file(text: str, key: str) -> np.ndarray:
         raw = base64.b64decode(text, validate=True)
     except (ValueError, binascii.Error):
         raise ObservationError(f"{key}: expected a base64 JPEG or a {ARRAY_TAG} array; the text is not base64") from None
-    image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
+    size = image_size(raw)
+    if size is None:
+        raise ObservationError(f"{key}: the base64 data is not a JPEG or PNG file with a readable header ({len(raw)} bytes)")
+    if not all(0 < n <= MAX_IMAGE_SIDE for n in size):
+        raise ObservationError(
+            f"{key}: a {size[0]}x{size[1]} image file; each side must be 1 to {MAX_IMAGE_SIDE} (refused before decoding)"
+        )
+    image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise ObservationError(f"{key}: the base64 data is not a JPEG or PNG image OpenCV can decode ({len(raw)} bytes)")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
@@ -101,6 +111,7 @@ def _image(value, key: str):
 
 
 def parse_message(body: bytes) -> dict:
+    check_json_bounds(body)
     try:
         message = json.loads(body)
     except (UnicodeDecodeError, json.JSONDecodeError) as err:

@@ -24,9 +24,10 @@ import numpy as np
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.core.joints import CAMERA_ALIASES
 from kinrt_edge.core.units import UnitConversion
+from kinrt_edge.runtime.array_bounds import MAX_IMAGE_SIDE
 
 UNITS = ("rad", "deg")
-MAX_IMAGE_SIDE = 4096  # far above any camera here; a bigger "image" is a malformed or hostile request
+MAX_ROWS = 1024  # a list of any length (committed actions: a policy's max_delay, below its horizon) holds at most this
 
 
 @dataclass
@@ -50,6 +51,7 @@ def float_array(value, key: str, shape: tuple[int | None, ...]) -> np.ndarray:
     """A float array (or a list of numbers, as JSON sends them) of ``shape`` (None: any size), finite, as float32."""
     want = "(" + ", ".join("d" if n is None else str(n) for n in shape) + ("," if len(shape) == 1 else "") + ")"
     if isinstance(value, list | tuple):
+        _check_lengths(value, key, shape, want)
         flat = np.asarray(value, dtype=object).ravel() if value else np.zeros(0)
         if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in flat):
             raise ObservationError(
@@ -63,6 +65,20 @@ def float_array(value, key: str, shape: tuple[int | None, ...]) -> np.ndarray:
     if not np.isfinite(value).all():
         raise ObservationError(f"{key}: holds NaN or inf")
     return value.astype(np.float32)
+
+
+def _check_lengths(value, key: str, shape: tuple[int | None, ...], want: str) -> None:
+    """Nested lists' lengths against ``shape`` by len() alone, before numpy walks them: a list of millions of numbers
+    is refused at once (an exact size that differs is left to the shape check, which says more)."""
+    level = [value]
+    for n in shape:
+        limit = MAX_ROWS if n is None else n
+        longest = max((len(v) for v in level if isinstance(v, list | tuple)), default=0)
+        if longest > limit:
+            raise ObservationError(f"{key}: expected shape {want}, got a list of {longest} items")
+        level = [x for v in level if isinstance(v, list | tuple) for x in v]
+    if any(isinstance(v, list | tuple) for v in level):
+        raise ObservationError(f"{key}: expected shape {want}, got lists nested more than {len(shape)} deep")
 
 
 def to_robot_units(x: np.ndarray, wire: UnitConversion | None) -> np.ndarray:

@@ -1,7 +1,8 @@
 """The served policy, shared by both wire protocols: the metadata sent on connect, and one inference at a time.
 
 Every connection's requests go through one single-thread worker: inferences never overlap (ONNX Runtime already
-uses the cores for one), and requests are run in the order they arrived, whichever client sent them. The reply is the
+uses the cores for one), and requests are run in the order they arrived, whichever client sent them. The worker takes
+only requests that passed their checks: decoding and checking (``prepare``) run in the connection's own thread. The reply is the
 policy's output in the client's units plus openpi's ``server_timing``. Units are converted at one boundary
 (kinrt_edge/core/units.py): the policy runs in its bundle's units behind ``with_robot_units``, and the client's
 (``--units``) are converted from and to the robot's, a gripper's motor angle through the motor table.
@@ -21,7 +22,7 @@ from kinrt_edge import __version__
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.joints import CAMERA_ALIASES
 from kinrt_edge.core.units import UnitConversion, with_robot_units
-from kinrt_edge.serving.request import UNITS, parse_request
+from kinrt_edge.serving.request import UNITS, Request, parse_request
 
 log = logging.getLogger("kinrt_edge.serving")
 SERVER_NAME = "kinrt-edge"  # metadata["server"]: how a remote executor tells this server from a plain openpi one
@@ -67,20 +68,28 @@ class PolicyService:
         self.metadata = server_metadata(policy.manifest, units)
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-serve")
 
-    def infer(self, obs, submitted: float | None = None) -> dict:
-        """One request -> the reply map (runs in the worker); ``RequestError`` with one clear message otherwise."""
-        started = time.perf_counter()
+    def prepare(self, obs) -> Request:
+        """Check and convert one observation (in the connection's own thread, never the worker: a request that takes
+        long to check or is refused delays no other client); ``RequestError`` with one clear message otherwise."""
         try:
-            request = parse_request(obs, self.policy.manifest, self.wire)
-            t0 = time.perf_counter()
-            out = self.policy.infer(request.images, request.prompt, request.state, seed=request.seed, committed=request.committed)
-            infer_ms = (time.perf_counter() - t0) * 1e3
+            return parse_request(obs, self.policy.manifest, self.wire)
         except KinRTError as err:
             raise RequestError(str(err)) from None
         except Exception as err:  # a request no check foresaw must not take the server down
             log.exception("request failed")
             raise RequestError(f"internal error on this request ({type(err).__name__}: {str(err)[:300]}); the server goes on") from None
-        timing = {"infer_ms": infer_ms}
+
+    def infer(self, request: Request, submitted: float | None = None) -> dict:
+        """One checked request -> the reply map (runs in the worker)."""
+        started = time.perf_counter()
+        try:
+            out = self.policy.infer(request.images, request.prompt, request.state, seed=request.seed, committed=request.committed)
+        except KinRTError as err:
+            raise RequestError(str(err)) from None
+        except Exception as err:
+            log.exception("inference failed")
+            raise RequestError(f"internal error on this request ({type(err).__name__}: {str(err)[:300]}); the server goes on") from None
+        timing = {"infer_ms": (time.perf_counter() - started) * 1e3}
         if submitted is not None:
             timing["queue_ms"] = (started - submitted) * 1e3  # waiting behind other clients' inferences
         return {
@@ -92,8 +101,8 @@ class PolicyService:
             "server_timing": timing,
         }
 
-    async def infer_async(self, obs) -> dict:
-        return await asyncio.get_running_loop().run_in_executor(self._worker, self.infer, obs, time.perf_counter())
+    async def infer_async(self, request: Request) -> dict:
+        return await asyncio.get_running_loop().run_in_executor(self._worker, self.infer, request, time.perf_counter())
 
     def close(self) -> None:
         self._worker.shutdown(wait=True)

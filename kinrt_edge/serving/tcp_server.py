@@ -2,7 +2,8 @@
 
 Every request gets one reply, in order; a bad request gets ``{"ok": false, "error": ...}`` and the connection goes
 on. Only a frame longer than ``max_message_bytes`` ends its connection (after the error reply): its body is never
-read, so the stream cannot be resynchronized.
+read. Each connection decodes and checks its messages in a thread of its own (the event loop only moves bytes), so a
+message that is slow to refuse delays only its own connection; the inference worker gets only checked requests.
 """
 
 from __future__ import annotations
@@ -10,9 +11,11 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.serving.diyrobot_wire import HEADER, decode_observation, frame, parse_message
+from kinrt_edge.serving.request import Request
 from kinrt_edge.serving.service import PolicyService, RequestError
 from kinrt_edge.serving.websocket_server import DEFAULT_MAX_MESSAGE_BYTES
 
@@ -38,20 +41,28 @@ class TcpPolicyServer:
                 writer.close()
             await self._server.wait_closed()
 
-    async def _reply(self, message: dict) -> dict:
-        cmd = message["cmd"]
+    def _decode(self, body: bytes) -> tuple[str, Request | None]:
+        """A message -> its cmd and, for "predict", the checked request (in the connection's thread)."""
+        message = parse_message(body)
+        if message["cmd"] != "predict":
+            return message["cmd"], None
+        if "obs" not in message:
+            raise RequestError('"predict" needs "obs": {"images": ..., "state": ..., "prompt": ...}')
+        return "predict", self.service.prepare(decode_observation(message["obs"]))
+
+    async def _reply(self, cmd: str, request: Request | None) -> dict:
         if cmd == "ping":
             return {"ok": True}
         if cmd == "metadata":
             return {"ok": True, "metadata": self.service.metadata}
         if cmd != "predict":
-            raise RequestError(f'unknown cmd {cmd!r}; send "predict", "metadata" or "ping"')
-        if "obs" not in message:
-            raise RequestError('"predict" needs "obs": {"images": ..., "state": ..., "prompt": ...}')
-        return {"ok": True, **await self.service.infer_async(decode_observation(message["obs"]))}
+            raise RequestError(f'unknown cmd {cmd!r}; send "predict", "metadata" or "ping"'[:300])
+        return {"ok": True, **await self.service.infer_async(request)}
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._writers.add(writer)
+        decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-decode")
+        loop = asyncio.get_running_loop()
         prev_total_ms = None
         try:
             while True:
@@ -67,9 +78,12 @@ class TcpPolicyServer:
                     return
                 body = await reader.readexactly(length)
                 try:
-                    reply = await self._reply(parse_message(body))
+                    reply = await self._reply(*await loop.run_in_executor(decoder, self._decode, body))
                 except (ObservationError, RequestError) as err:
                     reply = {"ok": False, "error": str(err)}
+                except Exception as err:  # a message no check foresaw: one error reply, the connection goes on
+                    log.exception("message failed")
+                    reply = {"ok": False, "error": f"internal error on this message ({type(err).__name__}); the connection goes on"}
                 if "server_timing" in reply and prev_total_ms is not None:
                     reply["server_timing"]["prev_total_ms"] = prev_total_ms
                 writer.write(frame(reply))
@@ -79,5 +93,6 @@ class TcpPolicyServer:
         except (ConnectionError, asyncio.IncompleteReadError) as err:
             log.info("client disconnected (%s)", err)
         finally:
+            decoder.shutdown(wait=False, cancel_futures=True)
             self._writers.discard(writer)
             writer.close()

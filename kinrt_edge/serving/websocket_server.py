@@ -7,20 +7,25 @@
 A request that cannot be served is answered with one text frame ``"error: <what is wrong>"`` (openpi-client raises it
 as a RuntimeError) and the connection stays open for the next one; openpi's own server closes it instead. A message
 above ``max_message_bytes`` is refused by the websocket layer itself: the connection is closed with code 1009
-("message too big") and the server goes on.
+("message too big") and the server goes on. Each connection decodes and checks its messages in a thread of its
+own, so a message that is slow to refuse delays only its own connection; the inference worker gets only checked
+requests.
 """
 
 from __future__ import annotations
 
+import asyncio
 import http
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import websockets
 from websockets.asyncio.server import Server, ServerConnection, serve
 
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
+from kinrt_edge.serving.request import Request
 from kinrt_edge.serving.service import PolicyService, RequestError
 
 log = logging.getLogger("kinrt_edge.serving")
@@ -52,9 +57,17 @@ class WebsocketPolicyServer:
             self._server.close()  # closes the open connections too (1001 going away)
             await self._server.wait_closed()
 
+    def _decode(self, message: bytes | str) -> Request:
+        """A message -> the checked request (in the connection's thread)."""
+        if isinstance(message, str):
+            raise RequestError("send the observation as a binary msgpack frame, not text")
+        return self.service.prepare(unpackb(message))
+
     async def _handle(self, ws: ServerConnection) -> None:
         peer = ws.remote_address
         log.info("client %s connected", peer)
+        decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-decode")
+        loop = asyncio.get_running_loop()
         prev_total_ms = None
         try:
             await ws.send(packb(self.service.metadata))
@@ -62,9 +75,7 @@ class WebsocketPolicyServer:
                 message = await ws.recv()
                 start = time.perf_counter()
                 try:
-                    if isinstance(message, str):
-                        raise RequestError("send the observation as a binary msgpack frame, not text")
-                    reply = await self.service.infer_async(unpackb(message))
+                    reply = await self.service.infer_async(await loop.run_in_executor(decoder, self._decode, message))
                 except (ObservationError, RequestError) as err:
                     await ws.send(f"error: {err}")
                     continue
@@ -74,3 +85,5 @@ class WebsocketPolicyServer:
                 prev_total_ms = (time.perf_counter() - start) * 1e3
         except websockets.ConnectionClosed as closed:
             log.info("client %s disconnected (%s)", peer, closed)
+        finally:
+            decoder.shutdown(wait=False, cancel_futures=True)
