@@ -6,8 +6,8 @@ round trip with two bomb clients sending bombs all the while, against the same c
 The bombs are those of issue 29: a 390 KB PNG that decodes to 20000 x 20000 pixels, a JPEG whose header says as much,
 a 57 MiB list of numbers as ``state``, JSON nested 50,000 deep, shapes ``[0, 2**70]`` and of 70 dimensions (diyrobot-tcp);
 the same list, a 50,000-deep msgpack, an array of 70 dimensions and one of 20000 x 20000 pixels declared (openpi). The
-server runs in this process as ``serve`` runs it; the probe (ping, then one inference, ``--requests`` times) and the two
-bomb clients each on a thread of their own. Targets (issue 29): ping under 100 ms, inference p99 within 2x idle.
+server runs in this process as ``serve`` runs it, the probe (ping, then one inference, ``--requests`` times) on a
+thread, the two bomb clients in processes of their own, each sending its bombs one after another, all the while. Targets (issue 29): ping under 100 ms, inference p99 within 2x idle.
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from __future__ import annotations
 import argparse
 import base64
 import json
+import multiprocessing
 import os
 import socket
 import struct
-import threading
 import time
 import zlib
 from pathlib import Path
@@ -182,15 +182,16 @@ def _probe(client, obs: dict, requests: int) -> dict:
     return {"ping_ms": _stats(pings), "infer_ms": _stats(infers), "wrong_replies": wrong}
 
 
-def _bomber(cls, port: int, bombs: list[bytes], offset: int, stop: threading.Event, counts: dict) -> None:
-    client = cls(port)
+def _bomber(protocol: str, port: int, obs: dict, offset: int, stop, refused, not_refused) -> None:
+    """One bomb client, in a process of its own (a hostile client shares nothing with the server but the machine)."""
+    bombs = list((tcp_bombs(obs) if protocol == "diyrobot-tcp" else openpi_bombs(obs)).values())
+    client = CLIENTS[protocol](port)
     try:
         i = offset
         while not stop.is_set():
-            if client.refused(bombs[i % len(bombs)]):
-                counts["refused"] += 1
-            else:
-                counts["not_refused"] += 1
+            counter = refused if client.refused(bombs[i % len(bombs)]) else not_refused
+            with counter.get_lock():
+                counter.value += 1
             i += 1
     finally:
         client.close()
@@ -207,21 +208,26 @@ def run_protocol(policy: Policy, protocol: str, requests: int) -> dict:
             for _ in range(3):  # warm-up
                 probe.infer(obs)
             idle = _probe(probe, obs, requests)
-            stop, counts = threading.Event(), {"refused": 0, "not_refused": 0}
-            bombers = [threading.Thread(target=_bomber, args=(cls, running.port, list(bombs.values()), k, stop, counts)) for k in (0, 1)]
-            for thread in bombers:
-                thread.start()
-            time.sleep(0.5)  # both bombers connected and sending
+            spawn = multiprocessing.get_context("spawn")
+            stop, refused, not_refused = spawn.Event(), spawn.Value("i", 0), spawn.Value("i", 0)
+            bombers = [
+                spawn.Process(target=_bomber, args=(protocol, running.port, obs, k, stop, refused, not_refused), daemon=True)
+                for k in (0, 1)
+            ]
+            for process in bombers:
+                process.start()
+            while refused.value + not_refused.value < 2:  # both bombers connected and refused once
+                time.sleep(0.05)
             try:
                 loaded = _probe(probe, obs, requests)
             finally:
                 stop.set()
-                for thread in bombers:
-                    thread.join(timeout=300)
+                for process in bombers:
+                    process.join(timeout=300)
             probe.close()
     finally:
         server.service.close()
-    return {"bombs": list(bombs), "idle": idle, "two_bombers": loaded, **counts}
+    return {"bombs": list(bombs), "idle": idle, "two_bombers": loaded, "refused": refused.value, "not_refused": not_refused.value}
 
 
 def run(bundle: Path | None, protocols: tuple[str, ...], requests: int, threads: int) -> dict:
