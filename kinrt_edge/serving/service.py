@@ -2,8 +2,8 @@
 
 Every connection's requests go through one single-thread worker: inferences never overlap (ONNX Runtime already
 uses the cores for one), and requests are run in the order they arrived, whichever client sent them. The worker takes
-only requests that passed their checks: decoding and checking (``prepare``) run in the connection's own thread. The reply is the
-policy's output in the client's units plus openpi's ``server_timing``. Units are converted at one boundary
+only requests that passed their checks: decoding and checking (``prepare``) run in the connection's own thread. The
+reply is the policy's output in the client's units plus openpi's ``server_timing``. Units are converted at one boundary
 (kinrt_edge/core/units.py): the policy runs in its bundle's units behind ``with_robot_units``, and the client's
 (``--units``) are converted from and to the robot's, a gripper's motor angle through the motor table.
 """
