@@ -2,7 +2,9 @@
 
 Every request gets one reply, in order; a bad request gets ``{"ok": false, "error": ...}`` and the connection goes
 on. Only a frame longer than ``max_message_bytes`` ends its connection (after the error reply): its body is never
-read, so the stream cannot be resynchronized.
+read, so the stream cannot be resynchronized. Each connection decodes and checks its messages in a thread of its own
+(the event loop only moves bytes), so a message that is slow to refuse delays only its own connection; the inference
+worker gets only checked requests.
 
 With an API key (``serve --api-key``, kinrt_edge/core/api_key.py) a connection's first message must be
 ``{"cmd": "auth", "api_key": "KEY"}``, answered ``{"ok": true}``; any other first message (another key, another cmd, a
@@ -15,10 +17,12 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from kinrt_edge.core.api_key import key_matches
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.serving.diyrobot_wire import HEADER, decode_observation, frame, parse_message
+from kinrt_edge.serving.request import Request
 from kinrt_edge.serving.service import PolicyService, RequestError
 from kinrt_edge.serving.websocket_server import DEFAULT_MAX_MESSAGE_BYTES
 
@@ -53,7 +57,16 @@ class TcpPolicyServer:
             return False
         return message["cmd"] == "auth" and key_matches(message.get("api_key"), self.api_key)
 
-    async def _reply(self, message: dict) -> dict:
+    def _decode(self, body: bytes) -> tuple[dict, Request | None]:
+        """A message -> itself and, for "predict", the checked request (in the connection's thread)."""
+        message = parse_message(body)
+        if message["cmd"] != "predict":
+            return message, None
+        if "obs" not in message:
+            raise RequestError('"predict" needs "obs": {"images": ..., "state": ..., "prompt": ...}')
+        return message, self.service.prepare(decode_observation(message["obs"]))
+
+    async def _reply(self, message: dict, request: Request | None) -> dict:
         cmd = message["cmd"]
         if cmd == "ping":
             return {"ok": True}
@@ -64,13 +77,13 @@ class TcpPolicyServer:
         if cmd == "metadata":
             return {"ok": True, "metadata": self.service.metadata}
         if cmd != "predict":
-            raise RequestError(f'unknown cmd {cmd!r}; send "predict", "metadata", "ping" or "auth"')
-        if "obs" not in message:
-            raise RequestError('"predict" needs "obs": {"images": ..., "state": ..., "prompt": ...}')
-        return {"ok": True, **await self.service.infer_async(decode_observation(message["obs"]))}
+            raise RequestError(f'unknown cmd {cmd!r}; send "predict", "metadata", "ping" or "auth"'[:300])
+        return {"ok": True, **await self.service.infer_async(request)}
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._writers.add(writer)
+        decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-decode")
+        loop = asyncio.get_running_loop()
         prev_total_ms = None
         authenticated = self.api_key is None
         try:
@@ -96,9 +109,12 @@ class TcpPolicyServer:
                     log.warning("refused a connection from %s: no valid API key", writer.get_extra_info("peername"))
                     return
                 try:
-                    reply = await self._reply(parse_message(body))
+                    reply = await self._reply(*await loop.run_in_executor(decoder, self._decode, body))
                 except (ObservationError, RequestError) as err:
                     reply = {"ok": False, "error": str(err)}
+                except Exception as err:  # a message no check foresaw: one error reply, the connection goes on
+                    log.exception("message failed")
+                    reply = {"ok": False, "error": f"internal error on this message ({type(err).__name__}); the connection goes on"}
                 if "server_timing" in reply and prev_total_ms is not None:
                     reply["server_timing"]["prev_total_ms"] = prev_total_ms
                 writer.write(frame(reply))
@@ -108,5 +124,6 @@ class TcpPolicyServer:
         except (ConnectionError, asyncio.IncompleteReadError) as err:
             log.info("client disconnected (%s)", err)
         finally:
+            decoder.shutdown(wait=False, cancel_futures=True)
             self._writers.discard(writer)
             writer.close()
