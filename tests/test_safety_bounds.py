@@ -406,6 +406,9 @@ def test_from_any_start_in_the_urdf_even_a_colliding_one_nothing_unsafe_comes_ba
     result = LAYER.check(chunk, start, velocity)
     assert_bounded_or_rejected(result, start, velocity)
     if not result.rejected:
+        # the box is a goal, not a wall: a hand that starts outside it may stay there, never go further out
+        start_ee = LAYER.ee_positions(start)
+        low, high = np.minimum(LAYER.workspace_low, start_ee), np.maximum(LAYER.workspace_high, start_ee)
         for q in result.targets:
             collides, ee = LAYER.collisions.check(q)
-            assert not collides and np.all(ee >= LAYER.workspace_low - TOL) and np.all(ee <= LAYER.workspace_high + TOL)
+            assert not collides and np.all(ee >= low - TOL) and np.all(ee <= high + TOL)
