@@ -204,6 +204,7 @@ class MotorTable:
 
 # --- validation ------------------------------------------------------------------------------------------
 
+CONTROL_HZ_RANGE = (1.0, 200.0)  # [bus] control_hz; above 200 Hz no bus of these motors answers a full cycle
 _BUS_FIELDS = {"bitrate": 1_000_000, "motor_timeout_ms": 100.0, "control_hz": None}
 _MOTOR_REQUIRED = ("joint", "motor_id", "model", "kp", "kd", "lower", "upper", "max_velocity")
 _MOTOR_OPTIONAL = {
@@ -265,7 +266,7 @@ def _parse(data: dict, source: str) -> MotorTable:
     bitrate = where.number(bus, "bitrate", lo=10_000, hi=8_000_000, integer=True)
     timeout_ms = where.number(bus, "motor_timeout_ms", lo=0.05, hi=200_000.0)
     # The robot's own control rate; above 200 Hz no bus of these motors answers a full cycle in time.
-    control_hz = None if bus["control_hz"] is None else where.number(bus, "control_hz", lo=1.0, hi=200.0)
+    control_hz = None if bus["control_hz"] is None else where.number(bus, "control_hz", lo=CONTROL_HZ_RANGE[0], hi=CONTROL_HZ_RANGE[1])
 
     where = _Where(source, "bridge")
     defaults = {f.name: f.default for f in fields(BridgeSettings)}

@@ -12,10 +12,8 @@ from __future__ import annotations
 
 import math
 
-from firmware_bridge.motor_table import MotorTable
+from firmware_bridge.motor_table import CONTROL_HZ_RANGE, MotorTable
 from kinrt_edge.core.errors import ConfigError
-
-CONTROL_HZ_RANGE = (1.0, 200.0)  # as the motor table's [bus] control_hz (firmware_bridge/motor_table.py)
 
 
 def _same(a: float, b: float) -> bool:

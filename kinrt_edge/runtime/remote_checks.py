@@ -19,7 +19,7 @@ import numpy as np
 
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.core.joints import CAMERA_NAMES, JOINT_NAMES
-from kinrt_edge.core.manifest import RTC_METHODS
+from kinrt_edge.core.manifest import RTC_METHODS, UNITS
 from kinrt_edge.core.text import shorten
 
 HORIZON_RANGE = (1, 1000)
@@ -29,7 +29,6 @@ IMAGE_SIZE_RANGE = (8, 1024)
 CONTROL_HZ_RANGE = (10.0, 1000.0)  # a bundle's bounds; the robot's own rate is then required (kinrt_edge/robot/control_rate.py)
 MAX_EXPERTS = 64
 MAX_TIMING_MS = 1e7  # a server's own timing figure above this (almost 3 hours) is garbage, not a measurement
-UNITS = ("rad", "deg")  # as kinrt_edge/serving/request.py
 
 
 class _Fields:

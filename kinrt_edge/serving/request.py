@@ -26,7 +26,6 @@ from kinrt_edge.core.joints import CAMERA_ALIASES
 from kinrt_edge.core.units import UnitConversion
 from kinrt_edge.runtime.array_bounds import MAX_IMAGE_SIDE
 
-UNITS = ("rad", "deg")
 MAX_ROWS = 1024  # a list of any length (committed actions: a policy's max_delay, below its horizon) holds at most this
 
 

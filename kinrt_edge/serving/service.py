@@ -21,8 +21,9 @@ from firmware_bridge.motor_table import MotorTable
 from kinrt_edge import __version__
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.joints import CAMERA_ALIASES
+from kinrt_edge.core.manifest import UNITS
 from kinrt_edge.core.units import UnitConversion, with_robot_units
-from kinrt_edge.serving.request import UNITS, Request, parse_request
+from kinrt_edge.serving.request import Request, parse_request
 
 log = logging.getLogger("kinrt_edge.serving")
 SERVER_NAME = "kinrt-edge"  # metadata["server"]: how a remote executor tells this server from a plain openpi one

@@ -122,11 +122,8 @@ def test_a_missing_serial_adapter_gets_a_serial_hint_and_socketcan_keeps_its_own
         ).open()
     assert "/dev/serial/by-id" in str(refused.value) and "ip link" not in str(refused.value)
     # SocketCAN: a network interface, brought up with ip link.
-    try:
+    with pytest.raises((OSError, can.CanError)):  # the precondition: no such interface on this machine
         can.Bus(interface="socketcan", channel="kinrtnosuch0").shutdown()
-        pytest.skip("a socketcan interface kinrtnosuch0 exists here")
-    except (OSError, can.CanError):
-        pass
     socketcan = dataclasses.replace(
         arm_on(missing), channels=(dataclasses.replace(arm_on(missing).channel("left"), interface="socketcan", device="kinrtnosuch0"),)
     )
