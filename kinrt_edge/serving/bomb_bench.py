@@ -1,13 +1,17 @@
 """What hostile requests cost the other clients of ``kinrt-edge serve``: a well-behaved client's ping and inference
 round trip with two bomb clients sending bombs all the while, against the same client on the idle server.
 
-    python -m kinrt_edge.serving.bomb_bench [--bundle DIR] [--protocol both] [--requests 50] [--threads 2] [--json out.json]
+    python -m kinrt_edge.serving.bomb_bench [--bundle DIR] [--protocol both] [--requests 50] [--threads 2] [--split-cores] [--json out.json]
 
 The bombs are those of issue 29: a 390 KB PNG that decodes to 20000 x 20000 pixels, a JPEG whose header says as much,
-a 57 MiB list of numbers as ``state``, JSON nested 50,000 deep, shapes ``[0, 2**70]`` and of 70 dimensions (diyrobot-tcp);
+a 57 MiB list of numbers as ``state``, JSON nested 50,000 deep, 56 MiB of base64 as ``state``, shapes ``[0, 2**70]`` and of 70 dimensions (diyrobot-tcp);
 the same list, a 50,000-deep msgpack, an array of 70 dimensions and one of 20000 x 20000 pixels declared (openpi). The
 server runs in this process as ``serve`` runs it, the probe (ping, then one inference, ``--requests`` times) on a
 thread, the two bomb clients in processes of their own, each sending its bombs one after another, all the while. Targets (issue 29): ping under 100 ms, inference p99 within 2x idle.
+
+``--split-cores`` gives the server (its event loop, decoding threads and ONNX Runtime's threads) one half of this
+process's CPUs and the clients the other half, as on a network where a hostile client's CPU is not the server's: what
+is left is what the bombs cost the server itself. Without it every process shares every core.
 """
 
 from __future__ import annotations
@@ -89,6 +93,7 @@ def tcp_bombs(obs: dict) -> dict[str, bytes]:
         "JPEG 20000x20000": predict(images={camera: base64.b64encode(jpeg_bomb()).decode()}),
         "57 MiB list as state": predict(state=[0.5] * (LIST_BOMB_BYTES // 5)),
         "JSON 50,000 deep": HEADER.pack(len(body)) + body,
+        "56 MiB of base64 as state": predict(state={"__numpy_array__": True, "data": "A" * (56 << 20), "dtype": "float32", "shape": [14]}),
         "shape [0, 2**70]": predict(state={"__numpy_array__": True, "data": "", "dtype": "float32", "shape": [0, 2**70]}),
         "70-dimension shape": predict(state={"__numpy_array__": True, "data": "AAAAAA==", "dtype": "float32", "shape": [1] * 70}),
     }
@@ -197,13 +202,16 @@ def _bomber(protocol: str, port: int, obs: dict, offset: int, stop, refused, not
         client.close()
 
 
-def run_protocol(policy: Policy, protocol: str, requests: int) -> dict:
+def run_protocol(policy: Policy, protocol: str, requests: int, client_cores: set[int] | None = None) -> dict:
     obs = good_obs(policy)
     bombs = tcp_bombs(obs) if protocol == "diyrobot-tcp" else openpi_bombs(obs)
     server = make_server(policy, ServeOptions(host="127.0.0.1", port=0, protocol=protocol))
     cls = CLIENTS[protocol]
     try:
         with BackgroundServer(server) as running:
+            server_cores = os.sched_getaffinity(0)
+            if client_cores:  # the server's threads exist now, with the server's cores; the probe and bombers get the rest
+                os.sched_setaffinity(0, client_cores)
             probe = cls(running.port)
             for _ in range(3):  # warm-up
                 probe.infer(obs)
@@ -225,27 +233,39 @@ def run_protocol(policy: Policy, protocol: str, requests: int) -> dict:
                 for process in bombers:
                     process.join(timeout=300)
             probe.close()
+            os.sched_setaffinity(0, server_cores)
     finally:
         server.service.close()
     return {"bombs": list(bombs), "idle": idle, "two_bombers": loaded, "refused": refused.value, "not_refused": not_refused.value}
 
 
-def run(bundle: Path | None, protocols: tuple[str, ...], requests: int, threads: int) -> dict:
+def run(bundle: Path | None, protocols: tuple[str, ...], requests: int, threads: int, split_cores: bool = False) -> dict:
     bundle_dir = resolve_bundle(bundle)
-    policy = Policy.load(bundle_dir, threads=threads)
-    return {
-        "bundle": str(bundle_dir),
-        "threads": threads,
-        "cores": os.cpu_count(),
-        "requests": requests,
-        "protocols": {p: run_protocol(policy, p, requests) for p in protocols},
-    }
+    cores = sorted(os.sched_getaffinity(0))
+    server_cores, client_cores = (set(cores[: len(cores) // 2]), set(cores[len(cores) // 2 :])) if split_cores else (set(cores), None)
+    if split_cores and len(cores) < 2:
+        raise SystemExit("--split-cores needs at least 2 CPUs")
+    os.sched_setaffinity(0, server_cores)  # before the policy loads: ONNX Runtime's threads keep the server's cores
+    try:
+        policy = Policy.load(bundle_dir, threads=min(threads, len(server_cores)))
+        return {
+            "bundle": str(bundle_dir),
+            "threads": min(threads, len(server_cores)),
+            "cores": os.cpu_count(),
+            "server_cores": sorted(server_cores),
+            "client_cores": sorted(client_cores) if client_cores else None,
+            "requests": requests,
+            "protocols": {p: run_protocol(policy, p, requests, client_cores) for p in protocols},
+        }
+    finally:
+        os.sched_setaffinity(0, cores)
 
 
 def print_report(report: dict, console: Console) -> None:
     table = Table(
         title=f"serve under bombs, {report['bundle']} ({report['threads']} ORT threads, {report['cores']} cores, loopback, "
-        f"{report['requests']} pings and inferences each)"
+        f"{report['requests']} pings and inferences each"
+        + (f"; server on CPUs {report['server_cores']}, clients on {report['client_cores']})" if report["client_cores"] else ")")
     )
     for column in ("protocol", "probe", "ping p50 ms", "ping max ms", "infer p50 ms", "infer p99 ms", "p99 / idle", "bombs refused"):
         table.add_column(column, justify="left" if column in ("protocol", "probe") else "right")
@@ -277,10 +297,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--protocol", choices=(*PROTOCOLS, "both"), default="both")
     parser.add_argument("--requests", type=int, default=50, help="pings and inferences of the probe client, each phase")
     parser.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="ONNX Runtime intra-op threads")
+    parser.add_argument("--split-cores", action="store_true", help="server on one half of the CPUs, clients on the other")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = parser.parse_args(argv)
     protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
-    report = run(args.bundle, protocols, args.requests, args.threads)
+    report = run(args.bundle, protocols, args.requests, args.threads, args.split_cores)
     print_report(report, Console())
     if args.json:
         write_json(args.json, report)

@@ -28,11 +28,12 @@ import numpy as np
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.runtime.array_bounds import MAX_IMAGE_SIDE, checked_shape
 from kinrt_edge.serving.image_header import image_size
-from kinrt_edge.serving.json_bounds import check_json_bounds
+from kinrt_edge.serving.json_bounds import loads_bounded
 
 HEADER = struct.Struct(">I")
 ARRAY_TAG = "__numpy_array__"
 JSON_KINDS = "biuf"
+B64_PIECE = 1 << 20  # base64 characters per decoding step (a multiple of 4)
 
 
 def frame(message: dict) -> bytes:
@@ -54,28 +55,57 @@ def encode_array(array: np.ndarray) -> dict:
 
 
 def decode_array(obj: dict, key: str) -> np.ndarray:
+    """A tagged array -> numpy, its dtype, shape and length checked before a byte of its base64 is decoded."""
     try:
         dtype = np.dtype(obj.get("dtype"))
-        data = base64.b64decode(obj.get("data", ""), validate=True)
-    except (TypeError, ValueError, binascii.Error):
-        raise ObservationError(f"{key}: an array needs a numpy 'dtype' and base64 'data', got dtype {obj.get('dtype')!r}") from None
+    except (TypeError, ValueError):
+        raise ObservationError(f"{key}: an array needs a numpy 'dtype' and base64 'data', got dtype {obj.get('dtype')!r}"[:300]) from None
     shape = obj.get("shape")
     if dtype.kind not in JSON_KINDS or not isinstance(shape, list):
         raise ObservationError(f"{key}: an array needs a numeric dtype and a list of sizes as shape, got {dtype} {shape!r}"[:300])
     shape = checked_shape(shape, key)
-    if int(np.prod(shape, dtype=object)) * dtype.itemsize != len(data):
-        raise ObservationError(
-            f"{key}: an array of shape {tuple(shape)} and dtype {dtype} needs {int(np.prod(shape)) * dtype.itemsize} bytes, got {len(data)}"
-        )
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    text = _base64_text(obj.get("data", ""), key)
+    needed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if base64_length(text) != needed:
+        raise ObservationError(f"{key}: an array of shape {tuple(shape)} and dtype {dtype} needs {needed} bytes, got {base64_length(text)}")
+    return np.frombuffer(decode_base64(text, key), dtype=dtype).reshape(shape)
 
 
-def decode_image_file(text: str, key: str) -> np.ndarray:
-    """base64 JPEG/PNG -> uint8 (H, W, 3) RGB."""
+def _base64_text(value, key: str) -> bytes | memoryview:
+    """A JSON string (or the message's own bytes, for a long one: json_bounds) as ASCII bytes."""
+    if isinstance(value, memoryview):
+        return value
     try:
-        raw = base64.b64decode(text, validate=True)
-    except (ValueError, binascii.Error):
-        raise ObservationError(f"{key}: expected a base64 JPEG or a {ARRAY_TAG} array; the text is not base64") from None
+        return value.encode("ascii")
+    except (AttributeError, UnicodeEncodeError):
+        raise ObservationError(f"{key}: expected base64 text, got {type(value).__name__}") from None
+
+
+def base64_length(text: bytes | memoryview) -> int:
+    """The bytes that base64 ``text`` decodes to, from its length and padding (-1 if its length is not base64's)."""
+    if len(text) % 4:
+        return -1
+    return len(text) // 4 * 3 - (len(text) > 0 and text[-1:] == b"=") - (len(text) > 1 and text[-2:-1] == b"=")
+
+
+def decode_base64(text: bytes | memoryview, key: str, what: str = "the data is not base64") -> bytes:
+    """Strict base64 (no whitespace, padding only at the end), decoded ``B64_PIECE`` characters at a time: the C
+    decoder holds the interpreter while it runs, so other threads run between pieces (50 MiB are ~1 s here)."""
+    pieces = []
+    try:
+        for at in range(0, len(text), B64_PIECE):
+            piece = text[at : at + B64_PIECE]
+            if at + B64_PIECE < len(text) and piece[-1:] == b"=":
+                raise binascii.Error("padding before the end")
+            pieces.append(binascii.a2b_base64(piece, strict_mode=True))
+    except binascii.Error as err:
+        raise ObservationError(f"{key}: {what} ({err})") from None
+    return b"".join(pieces)
+
+
+def decode_image_file(text, key: str) -> np.ndarray:
+    """base64 JPEG/PNG -> uint8 (H, W, 3) RGB."""
+    raw = decode_base64(_base64_text(text, key), key, f"expected a base64 JPEG or a {ARRAY_TAG} array; the text is not base64")
     size = image_size(raw)
     if size is None:
         raise ObservationError(f"{key}: the base64 data is not a JPEG or PNG file with a readable header ({len(raw)} bytes)")
@@ -104,7 +134,7 @@ def decode_observation(obs) -> dict:
 
 
 def _image(value, key: str):
-    if isinstance(value, str):
+    if isinstance(value, str | memoryview):  # a long string comes as a view of the message (json_bounds)
         return decode_image_file(value, key)
     if isinstance(value, dict) and value.get(ARRAY_TAG):
         return decode_array(value, key)
@@ -112,11 +142,7 @@ def _image(value, key: str):
 
 
 def parse_message(body: bytes) -> dict:
-    check_json_bounds(body)
-    try:
-        message = json.loads(body)
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ObservationError(f"the message is not UTF-8 JSON ({err})") from None
+    message = loads_bounded(body)
     if not isinstance(message, dict) or not isinstance(message.get("cmd"), str):
         raise ObservationError('a message is a JSON object with "cmd" (predict, metadata or ping)')
     return message

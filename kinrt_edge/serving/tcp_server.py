@@ -1,8 +1,8 @@
 """The DIYRobot's TCP policy protocol (``serve --protocol diyrobot-tcp``; the wire is in ``diyrobot_wire``).
 
 Every request gets one reply, in order; a bad request gets ``{"ok": false, "error": ...}`` and the connection goes
-on. Only a frame longer than ``max_message_bytes`` ends its connection (after the error reply): its body is never
-read, so the stream cannot be resynchronized. Each connection decodes and checks its messages in a thread of its own
+on. A frame longer than ``max_message_bytes`` gets its error reply as soon as its header is read; its body is then
+read and dropped piece by piece (never held), so the stream stays in step and the connection goes on. Each connection decodes and checks its messages in a thread of its own
 (the event loop only moves bytes), so a message that is slow to refuse delays only its own connection; the inference
 worker gets only checked requests.
 
@@ -29,6 +29,18 @@ from kinrt_edge.serving.websocket_server import DEFAULT_MAX_MESSAGE_BYTES
 log = logging.getLogger("kinrt_edge.serving")
 AUTH_MESSAGE_BYTES = 64 << 10  # a client that has not given the key cannot make the server read more than this
 NEEDS_KEY = 'this server needs its API key: send {"cmd": "auth", "api_key": "..."} first'
+
+
+DISCARD_PIECE = 1 << 16
+
+
+async def _discard(reader: asyncio.StreamReader, length: int) -> None:
+    """Read and drop ``length`` bytes, a piece at a time: an oversized body costs its connection time, not memory."""
+    while length > 0:
+        piece = await reader.read(min(length, DISCARD_PIECE))
+        if not piece:
+            raise asyncio.IncompleteReadError(b"", length)
+        length -= len(piece)
 
 
 class TcpPolicyServer:
@@ -96,9 +108,14 @@ class TcpPolicyServer:
                 limit = self.max_message_bytes if authenticated else AUTH_MESSAGE_BYTES
                 if length > limit:
                     error = f"a message of {length} bytes is over this server's limit of {limit}"
-                    writer.write(frame({"ok": False, "error": f"{error}{'' if authenticated else f' ({NEEDS_KEY})'}; closing"}))
+                    if not authenticated:  # a client without the key is not read further
+                        writer.write(frame({"ok": False, "error": f"{error} ({NEEDS_KEY}); closing"}))
+                        await writer.drain()
+                        return
+                    writer.write(frame({"ok": False, "error": f"{error}; send smaller frames (the connection goes on)"}))
                     await writer.drain()
-                    return
+                    await _discard(reader, length)
+                    continue
                 body = await reader.readexactly(length)
                 if not authenticated:
                     authenticated = self._gives_the_key(body)

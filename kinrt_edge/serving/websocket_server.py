@@ -88,6 +88,10 @@ class WebsocketPolicyServer:
                 except (ObservationError, RequestError) as err:
                     await ws.send(f"error: {err}")
                     continue
+                except Exception as err:  # a message no check foresaw: one error reply, the connection goes on
+                    log.exception("message failed")
+                    await ws.send(f"error: internal error on this message ({type(err).__name__}); the connection goes on")
+                    continue
                 if prev_total_ms is not None:  # openpi's figure: the previous request, receive to sent
                     reply["server_timing"]["prev_total_ms"] = prev_total_ms
                 await ws.send(packb(reply))

@@ -4,12 +4,16 @@ other client. The bombs are the benchmark's (kinrt_edge/serving/bomb_bench.py)."
 
 from __future__ import annotations
 
+import base64
 import json
+import os
 import threading
 
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from serving_helpers import serving
 
 from kinrt_edge.core.errors import ObservationError
@@ -19,13 +23,14 @@ from kinrt_edge.serving import tcp_server, websocket_server
 from kinrt_edge.serving.bomb_bench import CLIENTS, good_obs, jpeg_bomb, openpi_bombs, png_bomb, tcp_bombs
 from kinrt_edge.serving.diyrobot_wire import HEADER, frame
 from kinrt_edge.serving.image_header import image_size
-from kinrt_edge.serving.json_bounds import MAX_JSON_DEPTH, check_json_bounds
+from kinrt_edge.serving.json_bounds import LONG_STRING, MAX_JSON_DEPTH, check_json_bounds, loads_bounded
 
 TCP_REFUSALS = {
     "PNG 20000x20000": "a 20000x20000 image file; each side must be 1 to 4096 (refused before decoding)",
     "JPEG 20000x20000": "a 20000x20000 image file",
     "57 MiB list as state": "more than 100000 JSON separators",
     "JSON 50,000 deep": "more than 100000 JSON separators",
+    "56 MiB of base64 as state": "state: an array of shape (14,) and dtype float32 needs 56 bytes, got 44040192",
     "shape [0, 2**70]": "state: an array of shape (0, 1180591620717411303424) is over",
     "70-dimension shape": "state: an array of 70 dimensions; at most 8",
 }
@@ -61,6 +66,27 @@ def test_json_depth_counts_brackets_outside_strings_only():
     check_json_bounds(json.dumps({"prompt": "[" * 100 + '\\"' + "{" * 100, "x": ["\\", "]"]}).encode())
     with pytest.raises(ObservationError, match="nests deeper"):  # an escaped quote does not end the string, a real one does
         check_json_bounds(('{"a": "\\\\", "b": ' + "[" * 40 + "]" * 40 + "}").encode())
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    value=st.recursive(
+        st.none() | st.booleans() | st.integers() | st.text(max_size=5),
+        lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4), inner, max_size=4),
+        max_leaves=12,
+    ),
+    sizes=st.lists(st.sampled_from([0, 10, LONG_STRING, LONG_STRING + 1, 3 * LONG_STRING]), max_size=3),
+)
+def test_long_strings_come_back_as_views_of_the_message_and_the_rest_as_json_loads_reads_it(value, sizes):
+    longs = [base64.b64encode(bytes([i]) * n).decode() for i, n in enumerate(sizes)]
+    body = json.dumps({"value": value, "longs": longs}).encode()
+    parsed = loads_bounded(body)
+    assert parsed["value"] == value
+    for text, got in zip(longs, parsed["longs"]):
+        assert bytes(got) == text.encode() if isinstance(got, memoryview) else got == text
+        assert isinstance(got, memoryview) == (len(text) > LONG_STRING)
+    with pytest.raises(ObservationError, match="long strings carry base64 only"):
+        loads_bounded(json.dumps({"prompt": "\n" * LONG_STRING}).encode())
 
 
 def _refused_each(protocol: str, bombs: dict, refusals: dict, port: int, obs: dict) -> None:
@@ -160,3 +186,16 @@ def _decoded(array: dict) -> np.ndarray:
     from kinrt_edge.serving.diyrobot_wire import decode_array
 
     return decode_array(array, "actions")
+
+
+def test_the_bomb_bench_runs_split_across_cores_and_gives_the_cores_back(tiny_bundle):
+    """The benchmark at tiny size: every bomb refused, every probe reply right, this process's CPUs as they were."""
+    from kinrt_edge.serving.bomb_bench import run
+
+    before = os.sched_getaffinity(0)
+    report = run(tiny_bundle, ("diyrobot-tcp", "openpi"), requests=3, threads=1, split_cores=len(before) >= 2)
+    assert os.sched_getaffinity(0) == before
+    for protocol, figures in report["protocols"].items():
+        assert figures["refused"] >= 2 and figures["not_refused"] == 0, protocol
+        assert figures["idle"]["wrong_replies"] == 0 and figures["two_bombers"]["wrong_replies"] == 0, protocol
+        assert figures["two_bombers"]["infer_ms"]["n"] == 3

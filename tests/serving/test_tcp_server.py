@@ -136,10 +136,15 @@ def test_bad_messages_each_get_an_error_reply_and_the_server_goes_on(tiny_policy
             reply = client.read()
             assert reply["ok"] is False and match in reply["error"], (match, reply)
         assert client.ask({"cmd": "predict", "obs": good})["ok"] is True  # the same connection, after every bad message
-        client.send_raw(struct.pack(">I", 1 << 30))  # a frame header announcing 1 GiB: refused before reading it
+        oversized = (16 << 20) + 1
+        client.send_raw(struct.pack(">I", oversized))  # a frame header over the limit: refused before its body is read
         reply = client.read()
-        assert reply["ok"] is False and "over this server's limit" in reply["error"]
-        assert client.read() is None  # ... and that connection is closed: its stream cannot be resynchronized
+        assert reply["ok"] is False and "over this server's limit" in reply["error"] and "goes on" in reply["error"]
+        client.send_raw(b"\x5b" * oversized)  # the body arrives later: dropped piece by piece, the stream stays in step
+        assert client.ask({"cmd": "ping"}) == {"ok": True}
+        assert client.ask({"cmd": "predict", "obs": good})["ok"] is True
+        client.send_raw(struct.pack(">I", 1 << 30) + b"[" * 1000)  # announces 1 GiB, sends 1000 bytes and hangs up
+        assert client.read()["ok"] is False
         client.close()
         again = TcpClient(port)  # the server goes on
         assert again.ask({"cmd": "ping"}) == {"ok": True}
