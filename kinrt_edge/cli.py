@@ -24,20 +24,19 @@ from kinrt_edge.cli_support import (
     ServeUnits,
     check_output_file,
     check_output_folder,
+    chunk_execution_flags,
     clear_errors,
     console,
     cores,
-    crossfade_option,
-    delay_option,
-    rtc_option,
+    flag_group,
     shorten,
-    synchronous_option,
     task_list,
     thread_count,
 )
 from kinrt_edge.core.api_key import API_KEY_ENV
 from kinrt_edge.core.errors import BundleError, KinRTError
 from kinrt_edge.core.tasks import TASK_NAMES
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
 
 app = typer.Typer(
     add_completion=False, no_args_is_help=True, help="kinrt-edge: export, verify, run and benchmark KinRT policies on the DIYRobot."
@@ -151,17 +150,14 @@ def check(
 
 @app.command("eval")
 @clear_errors
+@chunk_execution_flags
 def eval_cmd(
     bundles: Optional[list[Path]] = typer.Argument(None, help="Bundles to evaluate on the same seeds (default: the embedded one)."),
     task: str = typer.Option("all", callback=task_list, help=f"Tasks to evaluate: {TASK_HELP}"),
     episodes: int = typer.Option(10, min=1, help="Episodes per task."),
     seed: int = typer.Option(10_000, min=0, help="First seed (keep it away from the training seeds)."),
     max_steps: Optional[int] = typer.Option(None, min=1, help="Control steps per episode (default: the task's budget)."),
-    actions_per_chunk: int = typer.Option(25, min=1, help="Actions executed from each chunk before switching."),
-    delay: int = delay_option(),
-    rtc: Optional[bool] = rtc_option(),
-    synchronous: bool = synchronous_option(),
-    crossfade: int = crossfade_option(),
+    chunks: ChunkExecution = ChunkExecution(),  # its flags: cli_support.CHUNK_FLAGS
     data: Optional[Path] = typer.Option(None, help="Held-out demonstrations for router accuracy."),
     labels: Optional[Path] = typer.Option(None, help="labels.npz whose clustering labels --data."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON."),
@@ -186,11 +182,7 @@ def eval_cmd(
         episodes=episodes,
         seed=seed,
         max_steps=max_steps,
-        actions_per_chunk=actions_per_chunk,
-        lead_steps=delay,
-        rtc=rtc,
-        synchronous=synchronous,
-        crossfade_steps=crossfade,
+        chunks=chunks,
         realtime=False,
         threads=threads,
         out_dir=out,
@@ -201,8 +193,89 @@ def eval_cmd(
         console.print(f"wrote {escape(str(json_out))}")
 
 
+# `run --robot`'s own flags, named after the RobotRunOptions fields they fill: field -> (type, option).
+ROBOT_FLAGS = {
+    "motors": (
+        Optional[Path],
+        lambda: typer.Option(
+            None, help="Robot: motor table TOML (default: firmware_bridge/diyrobot.toml for diyrobot, else firmware_bridge/motors.toml)."
+        ),
+    ),
+    "calibration": (
+        Optional[Path],
+        lambda: typer.Option(
+            None,
+            help="Robot: calibration file from kinrt-edge calibrate (default: $KINRT_EDGE_CALIBRATION_DIR or "
+            "~/.config/kinrt-edge/calibration, <table name>.toml). A table that needs one (diyrobot.toml) is never enabled "
+            "without it; --dry-run reads feedback without enabling anything.",
+        ),
+    ),
+    "can_interface": (CanInterface, lambda: typer.Option("socketcan", help="Robot: python-can interface carrying the --robot channel.")),
+    "dry_run": (bool, lambda: typer.Option(False, "--dry-run", help="Robot: compute and log every command without enabling the motors.")),
+    "cameras": (
+        Optional[list[str]],
+        lambda: typer.Option(
+            None,
+            "--camera",
+            help="Robot: NAME=SOURCE per camera (NAME a policy view or the DIYRobot's cam_high/cam_left_wrist/cam_right_wrist): "
+            "a device index or path (/dev/diyrobot/camera-overhead, /dev/v4l/by-id/...; 640x480 at 30 fps), a video file, "
+            "an image folder or 'synthetic'.",
+        ),
+    ),
+    "channels": (
+        Optional[list[str]],
+        lambda: typer.Option(
+            None,
+            "--channel",
+            help="Robot: NAME=DEVICE per motor-table channel, replacing the table's device for it "
+            "(e.g. left=/dev/ttyUSB0 for firmware_bridge/diyrobot.toml); repeatable.",
+        ),
+    ),
+    "policy": (
+        Optional[str],
+        lambda: typer.Option(
+            None,
+            "--policy",
+            help="Robot: run the inference on a policy server, ws://HOST:PORT (kinrt-edge serve, or openpi's: then --bundle names "
+            "the bundle it serves); executor, safety layer and bridge stay here.",
+        ),
+    ),
+    "policy_timeout_s": (
+        float,
+        lambda: typer.Option(
+            2.0,
+            "--policy-timeout",
+            min=0.05,
+            help="Robot with --policy: seconds a server answer may take before the robot is stopped and parked.",
+        ),
+    ),
+    "api_key": (
+        Optional[str],
+        lambda: typer.Option(
+            None, envvar=API_KEY_ENV, show_envvar=True, help="Robot with --policy: the server's API key (kinrt-edge serve --api-key)."
+        ),
+    ),
+    "start_pose": (
+        str,
+        lambda: typer.Option(
+            "bundle",
+            help="Robot: where the arms go before the policy's first chunk: 'bundle' (the pose its demonstrations start from; "
+            "the URDF home pose when the bundle records none), 'rest' (the motor table's), or a JSON file of the 14 joints.",
+        ),
+    ),
+    "max_rejected_chunks": (
+        int,
+        lambda: typer.Option(
+            3, min=1, help="End an episode after this many chunks in a row rejected by the safety layer, with its reason."
+        ),
+    ),
+}
+
+
 @app.command("run")
 @clear_errors
+@chunk_execution_flags
+@flag_group("hardware", ROBOT_FLAGS, dict)
 def run(
     sim: bool = typer.Option(False, "--sim", help="Run on the simulated DIYRobot (MuJoCo, headless)."),
     bundle: Optional[Path] = typer.Option(None, help="Policy bundle (default: the embedded one)."),
@@ -217,130 +290,56 @@ def run(
         help="Control rate; must match the bundle's (sim default: the bundle's; robot: the motor table's [bus] control_hz, which this must equal).",
     ),
     out: Path = typer.Option(Path("runs"), help="Folder for the episode summary JSON files."),
-    actions_per_chunk: int = typer.Option(25, min=1, help="Actions executed from each chunk before switching."),
-    delay: int = delay_option(),
-    rtc: Optional[bool] = rtc_option(),
-    synchronous: bool = synchronous_option(),
-    crossfade: int = crossfade_option(),
+    chunks: ChunkExecution = ChunkExecution(),  # its flags: cli_support.CHUNK_FLAGS
     threads: Optional[int] = typer.Option(None, min=1, callback=thread_count, help="ONNX Runtime intra-op threads (default: all cores)."),
     realtime: bool = typer.Option(True, "--realtime/--fast", help="Sim: pace ticks like the robot, or run flat out."),
+    prompt: Optional[str] = typer.Option(
+        None,
+        help="The instruction sent for every task (default: the task's prompt: the one the bundle's manifest lists for it, "
+        "else the DIYRobot's). Robot: without it, --task must name one task.",
+    ),
     robot: Optional[str] = typer.Option(
         None,
         "--robot",
         help="Run on the DIYRobot over CAN: 'diyrobot' (the real robot: firmware_bridge/diyrobot.toml, its channels and its "
         "calibration), a channel (can0), or 'virtual' for in-process virtual motors.",
     ),
-    motors: Optional[Path] = typer.Option(
-        None, help="Robot: motor table TOML (default: firmware_bridge/diyrobot.toml for diyrobot, else firmware_bridge/motors.toml)."
-    ),
-    calibration: Optional[Path] = typer.Option(
-        None,
-        help="Robot: calibration file from kinrt-edge calibrate (default: $KINRT_EDGE_CALIBRATION_DIR or "
-        "~/.config/kinrt-edge/calibration, <table name>.toml). A table that needs one (diyrobot.toml) is never enabled "
-        "without it; --dry-run reads feedback without enabling anything.",
-    ),
-    can_interface: CanInterface = typer.Option("socketcan", help="Robot: python-can interface carrying the --robot channel."),
-    dry_run: bool = typer.Option(False, "--dry-run", help="Robot: compute and log every command without enabling the motors."),
-    prompt: Optional[str] = typer.Option(
-        None,
-        help="The instruction sent for every task (default: the task's prompt: the one the bundle's manifest lists for it, "
-        "else the DIYRobot's). Robot: without it, --task must name one task.",
-    ),
-    camera: Optional[list[str]] = typer.Option(
-        None,
-        help="Robot: NAME=SOURCE per camera (NAME a policy view or the DIYRobot's cam_high/cam_left_wrist/cam_right_wrist): "
-        "a device index or path (/dev/diyrobot/camera-overhead, /dev/v4l/by-id/...; 640x480 at 30 fps), a video file, "
-        "an image folder or 'synthetic'.",
-    ),
-    channel: Optional[list[str]] = typer.Option(
-        None,
-        help="Robot: NAME=DEVICE per motor-table channel, replacing the table's device for it "
-        "(e.g. left=/dev/ttyUSB0 for firmware_bridge/diyrobot.toml); repeatable.",
-    ),
-    policy: Optional[str] = typer.Option(
-        None,
-        "--policy",
-        help="Robot: run the inference on a policy server, ws://HOST:PORT (kinrt-edge serve, or openpi's: then --bundle names "
-        "the bundle it serves); executor, safety layer and bridge stay here.",
-    ),
-    policy_timeout: float = typer.Option(
-        2.0, min=0.05, help="Robot with --policy: seconds a server answer may take before the robot is stopped and parked."
-    ),
-    api_key: Optional[str] = typer.Option(
-        None, envvar=API_KEY_ENV, show_envvar=True, help="Robot with --policy: the server's API key (kinrt-edge serve --api-key)."
-    ),
-    start_pose: str = typer.Option(
-        "bundle",
-        help="Robot: where the arms go before the policy's first chunk: 'bundle' (the pose its demonstrations start from; "
-        "the URDF home pose when the bundle records none), 'rest' (the motor table's), or a JSON file of the 14 joints.",
-    ),
-    max_rejected_chunks: int = typer.Option(
-        3, min=1, help="End an episode after this many chunks in a row rejected by the safety layer, with its reason."
-    ),
+    hardware: dict = None,  # ROBOT_FLAGS: RobotRunOptions' own fields, one flag each
 ):
     """Run a policy in closed loop: cameras -> runtime -> safety -> actuators, chunk after chunk."""
-    if policy is not None and robot is None:
+    if hardware["policy"] is not None and robot is None:
         raise KinRTError("--policy ws://HOST:PORT drives the robot (--robot ...); the sim runs its bundle here")
-    if robot is not None:
-        from kinrt_edge.robot.run import RobotRunOptions, parse_cameras, parse_channels, resolve_prompt, run_robot
-
-        if sim:
-            raise KinRTError("choose one: --sim or --robot")
-        check_output_folder(out, "--out")  # before the motors are enabled, not after the episode
-        options = RobotRunOptions(
-            robot=robot,
-            prompt=resolve_prompt(prompt, task, bundle),
-            episodes=episodes,
-            seed=seed,
-            max_steps=max_steps,
-            control_hz=control_hz,
-            actions_per_chunk=actions_per_chunk,
-            lead_steps=delay,
-            rtc=rtc,
-            synchronous=synchronous,
-            crossfade_steps=crossfade,
-            threads=threads,
-            motors=motors,
-            can_interface=can_interface,
-            dry_run=dry_run,
-            cameras=parse_cameras(camera),
-            channels=parse_channels(channel),
-            calibration=calibration,
-            out_dir=out,
-            policy=policy,
-            policy_timeout_s=policy_timeout,
-            api_key=api_key,
-            start_pose=start_pose,
-            max_rejected_chunks=max_rejected_chunks,
-        )
-        run_robot(bundle, options, console)
-        return
-    if not sim:
+    if sim and robot is not None:
+        raise KinRTError("choose one: --sim or --robot")
+    if not sim and robot is None:
         raise KinRTError("say where to run: --sim for the simulated DIYRobot, --robot can0 (or virtual) for the real one")
+    episode = dict(episodes=episodes, seed=seed, max_steps=max_steps, control_hz=control_hz, chunks=chunks, threads=threads, out_dir=out)
+    if sim:
+        _run_sim(bundle, task, prompt, record, realtime, episode)
+    else:
+        _run_robot(bundle, robot, task, prompt, episode, hardware)
+
+
+def _run_sim(bundle: Optional[Path], task: str, prompt: Optional[str], record: Optional[Path], realtime: bool, episode: dict) -> None:
+    """`run --sim`: ``episode`` holds the options sim and robot share (episodes, seeds, steps, rate, chunks, threads, out)."""
     from kinrt_edge.core.tasks import resolve_tasks
     from kinrt_edge.sim.run import SimRunOptions, run_sim
 
     if record is not None:
         check_output_file(record, "--record", suffix=".mp4")
-    check_output_folder(out, "--out")
-    options = SimRunOptions(
-        tasks=resolve_tasks(task),
-        episodes=episodes,
-        seed=seed,
-        max_steps=max_steps,
-        control_hz=control_hz,
-        actions_per_chunk=actions_per_chunk,
-        lead_steps=delay,
-        rtc=rtc,
-        synchronous=synchronous,
-        crossfade_steps=crossfade,
-        realtime=realtime,
-        threads=threads,
-        record=record,
-        out_dir=out,
-        prompt=prompt,
-    )
+    check_output_folder(episode["out_dir"], "--out")
+    options = SimRunOptions(tasks=resolve_tasks(task), **episode, realtime=realtime, record=record, prompt=prompt)
     run_sim(bundle, options, console)
+
+
+def _run_robot(bundle: Optional[Path], robot: str, task: str, prompt: Optional[str], episode: dict, hardware: dict) -> None:
+    """`run --robot`: ``episode`` as for the sim; ``hardware``: the ROBOT_FLAGS, by RobotRunOptions field."""
+    from kinrt_edge.robot.run import RobotRunOptions, parse_cameras, parse_channels, resolve_prompt, run_robot
+
+    check_output_folder(episode["out_dir"], "--out")  # before the motors are enabled, not after the episode
+    parsed = {"cameras": parse_cameras(hardware["cameras"]), "channels": parse_channels(hardware["channels"])}
+    options = RobotRunOptions(robot=robot, prompt=resolve_prompt(prompt, task, bundle), **episode, **(hardware | parsed))
+    run_robot(bundle, options, console)
 
 
 @app.command("serve")
@@ -459,20 +458,8 @@ def bench_cmd(
         check_output_file(json_out, "--json")  # before the benchmark, not after it
     omp_wait_policy = runner.thread_wait_policy(spin)  # before anything loads torch
     measured_policies = runner.parse_torch_policies(torch_policies)  # refused before anything is made or run
-    wanted = None
-    if backends:
-        wanted = [b.strip() for b in backends.split(",") if b.strip()]
-        unknown = sorted(set(wanted) - set(runner.BACKENDS))
-        if unknown or not wanted:
-            raise typer.BadParameter(f"--backends: unknown {unknown}; choose from {', '.join(runner.BACKENDS)}")
-    depth = None
-    if full_depth:
-        parts = full_depth.split(",")
-        if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
-            raise typer.BadParameter(f"--full-depth {full_depth!r}: give 'LAYERS,VIT_LAYERS', e.g. 18,27")
-        depth = (int(parts[0]), int(parts[1]))
-    elif preset == "paper" and layers:
-        depth = (18, 27)
+    wanted = _bench_backends(backends, runner.BACKENDS)
+    depth = _full_depth(full_depth, preset, layers)
     with tempfile.TemporaryDirectory(prefix="kinrt-bench-") as tmp, console.status("preparing") as status:
         paths = bench_sources.prepare(list(sources or []), wanted, work_dir or Path(tmp), preset, layers, steps, progress=status.update)
         spec = runner.BenchSpec(
@@ -493,6 +480,27 @@ def bench_cmd(
     if json_out:
         write_json(json_out, result)
         console.print(f"wrote {escape(str(json_out))}")
+
+
+def _bench_backends(spec: Optional[str], known: tuple[str, ...]) -> Optional[list[str]]:
+    """`--backends torch,ort`: the names, each a known backend; None: all the sources allow."""
+    if not spec:
+        return None
+    wanted = [b.strip() for b in spec.split(",") if b.strip()]
+    unknown = sorted(set(wanted) - set(known))
+    if unknown or not wanted:
+        raise typer.BadParameter(f"--backends: unknown {unknown}; choose from {', '.join(known)}")
+    return wanted
+
+
+def _full_depth(spec: Optional[str], preset: Optional[str], layers: Optional[int]) -> Optional[tuple[int, int]]:
+    """`--full-depth LAYERS,VIT_LAYERS` to extrapolate to; the paper's depth for a reduced `--preset paper --layers`."""
+    if spec:
+        parts = spec.split(",")
+        if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+            raise typer.BadParameter(f"--full-depth {spec!r}: give 'LAYERS,VIT_LAYERS', e.g. 18,27")
+        return int(parts[0]), int(parts[1])
+    return (18, 27) if preset == "paper" and layers else None
 
 
 def _bundle_steps(paths: dict, default: int) -> int:

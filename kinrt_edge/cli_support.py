@@ -5,10 +5,13 @@ counts, and outputs checked for writability before any work starts."""
 from __future__ import annotations
 
 import functools
+import inspect
 import os
 import tempfile
+from collections.abc import Callable
+from dataclasses import fields
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, Optional
 
 import can
 import typer
@@ -24,9 +27,10 @@ from kinrt_edge.core.tasks import resolve_tasks
 from kinrt_edge.core.text import shorten
 from kinrt_edge.core.transforms import StateMode
 from kinrt_edge.data.archetypes import SOURCES
-from kinrt_edge.runtime.executor import CROSSFADE_STEPS
+from kinrt_edge.runtime.chunk_execution import MINIMUM, ChunkExecution
 
 console = Console(stderr=True, soft_wrap=True)  # one error = one line, never wrapped
+DEFAULT_CHUNKS = ChunkExecution()  # the flags' defaults are the options object's own
 
 
 def clear_errors(fn):
@@ -121,35 +125,91 @@ ServeProtocol = Literal["openpi", "diyrobot-tcp"]  # kinrt-edge serve (kinrt_edg
 ServeUnits = Literal["rad", "deg"]  # kinrt-edge serve --units (kinrt_edge/serving/request.py UNITS)
 
 
-# The chunk-switching options `run` and `eval` share (kinrt_edge/runtime/executor.py).
-def delay_option():
-    return typer.Option(
-        2,
-        min=0,
-        help="Inference delay in control ticks: the next chunk is computed from an observation this many ticks before the "
-        "switch. Sim without pacing (--fast, eval): imposed exactly, so slow hardware is studied deterministically. "
-        "Real time: the start value, then the measured latency's p95 plus a tick.",
-    )
+# One flag per ChunkExecution field, for every command that executes chunks (`run`, `eval`): field -> (type, option).
+CHUNK_FLAGS: dict[str, tuple[type, Callable[[], Any]]] = {
+    "actions_per_chunk": (
+        int,
+        lambda: typer.Option(
+            DEFAULT_CHUNKS.actions_per_chunk, min=MINIMUM["actions_per_chunk"], help="Actions executed from each chunk before switching."
+        ),
+    ),
+    "delay": (
+        int,
+        lambda: typer.Option(
+            DEFAULT_CHUNKS.delay,
+            min=MINIMUM["delay"],
+            help="Inference delay in control ticks: the next chunk is computed from an observation this many ticks before the "
+            "switch. Sim without pacing (--fast, eval): imposed exactly, so slow hardware is studied deterministically. "
+            "Real time: the start value, then the measured latency's p95 plus a tick.",
+        ),
+    ),
+    "rtc": (
+        Optional[bool],
+        lambda: typer.Option(
+            DEFAULT_CHUNKS.rtc,
+            "--rtc/--no-rtc",
+            help="Real-time chunking: the next chunk continues the actions run during the delay (bundles that take them). "
+            "Default: on for a model trained with --rtc-max-delay; --rtc inpaints them into any other.",
+        ),
+    ),
+    "synchronous": (
+        bool,
+        lambda: typer.Option(DEFAULT_CHUNKS.synchronous, "--synchronous", help="Hold still at each switch until the next chunk is there."),
+    ),
+    "crossfade": (
+        int,
+        lambda: typer.Option(
+            DEFAULT_CHUNKS.crossfade,
+            "--crossfade",
+            min=MINIMUM["crossfade"],
+            help="Blend each new chunk into the running one over this many ticks after the switch, at most the actions "
+            "per chunk (0: switch at once; not with --synchronous).",
+        ),
+    ),
+    "adaptive_delay": (
+        Optional[bool],
+        lambda: typer.Option(
+            DEFAULT_CHUNKS.adaptive_delay,
+            "--adaptive-delay/--fixed-delay",
+            help="Real time: re-estimate the delay from the measured latency after every chunk (default: on in real time, "
+            "unless --synchronous); --fixed-delay keeps --delay throughout.",
+        ),
+    ),
+}
 
 
-def rtc_option():
-    return typer.Option(
-        None,
-        "--rtc/--no-rtc",
-        help="Real-time chunking: the next chunk continues the actions run during the delay (bundles that take them). "
-        "Default: on for a model trained with --rtc-max-delay; --rtc inpaints them into any other.",
-    )
+def flag_group(param: str, flags: dict[str, tuple[Any, Callable[[], Any]]], build: Callable[..., Any]):
+    """A decorator: the command's parameter ``param`` becomes one flag per entry of ``flags`` (parameter name ->
+    (type, typer option)), listed in --help where ``param`` stood, and the command is called with
+    ``param=build(**their values)``: one object (or dict) for a group of options instead of a parameter each."""
+
+    def decorate(command):
+        signature = inspect.signature(command, eval_str=True)
+        params = []
+        for p in signature.parameters.values():
+            if p.name != param:
+                params.append(p)
+                continue
+            for name, (kind, option) in flags.items():
+                params.append(inspect.Parameter(name, inspect.Parameter.POSITIONAL_OR_KEYWORD, default=option(), annotation=kind))
+
+        @functools.wraps(command)
+        def wrapper(**kwargs):
+            group = build(**{name: kwargs.pop(name) for name in flags})
+            return command(**kwargs, **{param: group})
+
+        wrapper.__signature__ = signature.replace(parameters=params)
+        wrapper.__annotations__ = {p.name: p.annotation for p in params}
+        return wrapper
+
+    return decorate
 
 
-def synchronous_option():
-    return typer.Option(False, "--synchronous", help="Hold still at each switch until the next chunk is there.")
-
-
-def crossfade_option():
-    return typer.Option(
-        CROSSFADE_STEPS,
-        "--crossfade",
-        min=0,
-        help="Blend each new chunk into the running one over this many ticks after the switch, at most the actions "
-        "per chunk (0: switch at once; not with --synchronous).",
-    )
+def chunk_execution_flags(command):
+    """Give ``command`` the chunk-execution flags in place of its ``chunks`` parameter, and call it with the one
+    ChunkExecution they make (its range errors print as one line under `clear_errors`). Refuses, at import, a field
+    without a flag, so a new option cannot be left off the CLI."""
+    names = [f.name for f in fields(ChunkExecution)]
+    if set(names) != set(CHUNK_FLAGS):
+        raise TypeError(f"CHUNK_FLAGS {sorted(CHUNK_FLAGS)} must name every ChunkExecution field {sorted(names)}")
+    return flag_group("chunks", {name: CHUNK_FLAGS[name] for name in names}, ChunkExecution)(command)

@@ -100,7 +100,7 @@ def test_eval_without_a_bundle_uses_the_embedded_one(tmp_path):
     report = json.loads(report_path.read_text())
     assert list(report["bundles"]) == [str(default_bundle_dir())]
     assert report["bundles"][str(default_bundle_dir())]["tasks"]["press_button"]["episodes"] == 1
-    assert report["executor"]["crossfade_steps"] == 10  # switches blended over 10 ticks unless --crossfade says otherwise
+    assert report["chunk_execution"]["crossfade"] == 10  # switches blended over 10 ticks unless --crossfade says otherwise
 
 
 def test_run_needs_sim_or_robot_and_says_so_in_one_line(tmp_path):

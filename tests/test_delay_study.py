@@ -33,7 +33,10 @@ def test_a_small_study_reports_each_cell_and_plots(tiny_bundle, tmp_path):
     assert by[("async+inpaint", 3)]["committed_chunks"] > 0  # the tiny bundle's graphs inpaint
     assert by[("async", 3)]["committed_chunks"] == by[("synchronous", 3)]["committed_chunks"] == 0
     assert all(r["episodes"] == 1 and 0.0 <= r["average_success"] <= 1.0 for r in report["cells"])
-    assert {r["cell"]["method"]: r["crossfade_steps"] for r in report["cells"]} == {"synchronous": 0, "async": 2, "async+inpaint": 2}
+    recorded = {r["cell"]["method"]: r["chunk_execution"] for r in report["cells"]}  # each cell's options, whole
+    assert {m: c["crossfade"] for m, c in recorded.items()} == {"synchronous": 0, "async": 2, "async+inpaint": 2}
+    assert {m: c["rtc"] for m, c in recorded.items()} == {"synchronous": False, "async": False, "async+inpaint": True}
+    assert report["chunk_execution"]["crossfade"] == 2
     assert all(r["max_jump_policy"] > 0 for r in report["cells"])
     assert (tmp_path / "d.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

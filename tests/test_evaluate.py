@@ -44,7 +44,14 @@ def test_eval_report_on_two_bundles(tiny_bundle, tmp_path):
     )
     assert result.exit_code == 0, result.output
     data = json.loads(report.read_text())
-    assert data["executor"] == {"actions_per_chunk": 25, "lead_steps": 2, "rtc": None, "synchronous": False, "crossfade_steps": 4}
+    assert data["chunk_execution"] == {
+        "actions_per_chunk": 25,
+        "delay": 2,
+        "rtc": None,
+        "synchronous": False,
+        "crossfade": 4,
+        "adaptive_delay": None,
+    }
     entry = data["bundles"][str(tiny_bundle)]
     assert set(entry["tasks"]) == {"press_button", "pull_bottle"}
     for row in entry["tasks"].values():

@@ -14,8 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from kinrt_edge.core.errors import RobotMismatchError
+from kinrt_edge.core.errors import ConfigError, RobotMismatchError
 from kinrt_edge.core.joints import CAMERA_NAMES, JOINT_NAMES
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
 from kinrt_edge.runtime.executor import ChunkExecutor, check_policy_fits
 from kinrt_edge.safety import SafetyLayer
 from kinrt_edge.sim.env import DIYRobotSim
@@ -96,10 +97,12 @@ def sim():
         yield sim
 
 
-def run(sim, policy, steps, realtime=False, actions=10, lead=2, **options):
+def run(sim, policy, steps, realtime=False, actions=10, lead=2, max_rejected_chunks=3, **options):
+    """``options``: ChunkExecution's fields besides the actions per chunk and the delay; no crossfade unless given."""
     sent = []
+    chunks = ChunkExecution(actions_per_chunk=actions, delay=lead, **{"crossfade": 0, **options})
     with ChunkExecutor(
-        policy, sim, SafetyLayer(20.0), control_hz=20.0, actions_per_chunk=actions, lead_steps=lead, realtime=realtime, **options
+        policy, sim, SafetyLayer(20.0), control_hz=20.0, chunks=chunks, realtime=realtime, max_rejected_chunks=max_rejected_chunks
     ) as executor:
         stats = executor.run_episode(
             "press the button", steps, stop_when=lambda: sim.succeeded, on_step=lambda tick, target: sent.append(target.copy())
@@ -130,7 +133,7 @@ def test_the_actions_run_during_the_delay_are_committed_to_the_policy(demonstrat
     # every chunk after the first (and one still computing when the task was done) continued the committed actions
     assert len(policy.committed) == stats.committed_chunks >= stats.chunks - 1 >= 1
     assert {len(c) for _, c in policy.committed} == {min(lead, 8)}  # capped by the model's maximum delay
-    assert stats.leads == [lead] * stats.committed_chunks
+    assert stats.delays == [lead] * stats.committed_chunks
 
 
 @pytest.mark.parametrize("rtc", [False, None], ids=["off", "default-for-an-inpainting-bundle"])
@@ -149,7 +152,7 @@ def test_a_synchronous_robot_holds_still_for_the_imposed_delay(demonstration, si
     np.testing.assert_array_equal(sent[:10], targets[:10])
     held = sent[10:14]
     assert np.all(held == sent[9]) and not np.all(sent[14] == sent[9])  # 4 ticks still, then the next chunk
-    assert set(stats.leads) == {0}  # observed at the switch: nothing runs during the delay
+    assert set(stats.delays) == {0}  # observed at the switch: nothing runs during the delay
 
 
 class DisagreeingChunks(ReplayChunks):
@@ -169,12 +172,12 @@ class DisagreeingChunks(ReplayChunks):
 
 @pytest.mark.parametrize("lead", [0, 3])
 def test_a_crossfade_spreads_the_switch_over_k_ticks(demonstration, sim, lead):
-    """With crossfade_steps K, the K targets after a switch blend the running chunk into the new one linearly;
+    """With crossfade K, the K targets after a switch blend the running chunk into the new one linearly;
     then the new chunk runs as it is. Without it, the whole disagreement lands in one tick."""
     states, targets = demonstration
     actions, k = 10, 4
     policy = DisagreeingChunks(states, targets)
-    stats, sent = run(sim, policy, 30, actions=actions, lead=lead, crossfade_steps=k)
+    stats, sent = run(sim, policy, 30, actions=actions, lead=lead, crossfade=k)
     assert stats.interventions == {}  # what was asked is what was sent
     old, new = policy.chunks[0], policy.chunks[1]
     weight = (np.arange(1, k + 1) / (k + 1))[:, None]
@@ -192,7 +195,7 @@ def test_chunks_that_agree_are_not_changed_by_a_crossfade_even_when_late(demonst
     joined further in (the blend is aligned by tick, not by index)."""
     states, targets = demonstration
     policy = ReplayChunks(states, targets, delay_s=0.25, exact=False)  # 5 ticks at 20 Hz, lead 2
-    stats, sent = run(sim, policy, 45, realtime=True, adapt_lead=False, crossfade_steps=6)
+    stats, sent = run(sim, policy, 45, realtime=True, adaptive_delay=False, crossfade=6)
     assert stats.late_switches >= 1
     np.testing.assert_allclose(sent, targets[: len(sent)], atol=1e-9)
 
@@ -200,10 +203,10 @@ def test_chunks_that_agree_are_not_changed_by_a_crossfade_even_when_late(demonst
 def test_a_synchronous_robot_does_not_crossfade(demonstration, sim):
     states, targets = demonstration
     policy = DisagreeingChunks(states, targets)
-    stats, _ = run(sim, policy, 30, actions=10, lead=2, synchronous=True, crossfade_steps=4)
+    stats, _ = run(sim, policy, 30, actions=10, lead=2, synchronous=True, crossfade=4)
     assert stats.boundary_raw[0] == stats.boundary_policy[0]
-    with pytest.raises(ValueError, match="crossfade_steps"):
-        ChunkExecutor(policy, sim, SafetyLayer(20.0), control_hz=20.0, crossfade_steps=-1)
+    with pytest.raises(ConfigError, match="crossfade must be a whole number >= 0"):
+        ChunkExecution(crossfade=-1)
 
 
 def test_in_real_time_the_delay_follows_the_measured_latency(demonstration, sim):
@@ -211,15 +214,15 @@ def test_in_real_time_the_delay_follows_the_measured_latency(demonstration, sim)
     policy = ReplayChunks(states, targets, delay_s=0.2, exact=False, max_delay=49)  # 4 ticks at 20 Hz
     stats, _ = run(sim, policy, 80, realtime=True, actions=20, lead=1, rtc=True)
     # from the first chunk on (its own inference is measured too): p95 of ~200 ms (4 ticks, rounded up) + a tick
-    assert stats.leads and all(5 <= lead <= 7 for lead in stats.leads)
-    assert stats.summary()["lead_steps"]["p95"] >= 5
+    assert stats.delays and all(5 <= lead <= 7 for lead in stats.delays)
+    assert stats.summary()["delay"]["p95"] >= 5
 
 
 def test_a_late_policy_is_joined_at_the_right_index(demonstration, sim):
     """Inference slower than the lead: the robot runs on the old chunk's tail, then joins the new one in step."""
     states, targets = demonstration
     policy = ReplayChunks(states, targets, delay_s=0.25)  # 5 ticks at 20 Hz, lead is 2 (and stays: not adapted)
-    stats, sent = run(sim, policy, 45, realtime=True, adapt_lead=False)
+    stats, sent = run(sim, policy, 45, realtime=True, adaptive_delay=False)
     assert stats.late_switches >= 1 and stats.late_steps >= 1
     np.testing.assert_array_equal(sent, targets[: len(sent)])
     summary = stats.summary()
@@ -229,7 +232,7 @@ def test_a_late_policy_is_joined_at_the_right_index(demonstration, sim):
 def test_a_starved_loop_holds_the_last_target(demonstration, sim):
     states, targets = demonstration
     policy = ReplayChunks(states, targets, manifest=Manifest(horizon=13), delay_s=0.5, exact=False)
-    stats, sent = run(sim, policy, 30, realtime=True, adapt_lead=False)
+    stats, sent = run(sim, policy, 30, realtime=True, adaptive_delay=False)
     assert stats.starved_steps >= 1
     held = np.flatnonzero(np.all(np.diff(sent, axis=0) == 0, axis=1))
     assert len(held) >= stats.starved_steps
@@ -308,17 +311,19 @@ def test_the_prompt_reaches_the_policy(demonstration, sim):
 )
 def test_a_bundle_that_does_not_fit_is_refused(sim, change, message):
     with pytest.raises(RobotMismatchError, match=message):
-        check_policy_fits(Manifest(**change), sim, 20.0, actions_per_chunk=25, lead_steps=2)
+        check_policy_fits(Manifest(**change), sim, 20.0, ChunkExecution(actions_per_chunk=25, delay=2))
 
 
 def test_a_model_acting_in_more_dimensions_than_the_robot_has_joints_fits(sim):
     """openpi pads actions to 32: the runtime drops the padding, so only the joint names must match the robot."""
-    check_policy_fits(Manifest(action_dim=32), sim, 20.0, actions_per_chunk=25, lead_steps=2)
+    check_policy_fits(Manifest(action_dim=32), sim, 20.0, ChunkExecution(actions_per_chunk=25, delay=2))
 
 
-def test_lead_must_leave_room_in_the_chunk(sim):
-    with pytest.raises(RobotMismatchError, match="lead"):
-        check_policy_fits(Manifest(), sim, 20.0, actions_per_chunk=5, lead_steps=5)
+def test_the_delay_must_leave_room_in_the_chunk(sim):
+    with pytest.raises(ConfigError, match="a delay of 5 ticks needs more actions per chunk"):
+        ChunkExecution(actions_per_chunk=5, delay=5)
+    with pytest.raises(RobotMismatchError, match="do not fit the policy's horizon of 50"):
+        check_policy_fits(Manifest(), sim, 20.0, ChunkExecution(actions_per_chunk=40, delay=11))
     with pytest.raises(RobotMismatchError, match="safety layer"):
         ChunkExecutor(ReplayChunks(None, None), sim, SafetyLayer(10.0), control_hz=20.0)
 

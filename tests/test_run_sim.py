@@ -14,6 +14,7 @@ from kinrt_edge.cli import app
 from kinrt_edge.core.joints import JOINT_NAMES
 from kinrt_edge.core.tasks import PROMPTS
 from kinrt_edge.data.video import video_info
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
 from kinrt_edge.safety import Reason
 from kinrt_edge.sim.tasks import TASK_NAMES
 
@@ -56,6 +57,7 @@ def test_a_short_episode_writes_its_summary_and_video(tiny_bundle, tmp_path):
         summary = json.loads((tmp_path / "runs" / f"press_button_seed{seed}.json").read_text())
         summaries.append(summary)
         assert summary["task"] == "press_button" and summary["seed"] == seed
+        assert summary["chunk_execution"] == ChunkExecution(actions_per_chunk=10, crossfade=3).to_dict()  # the flags, whole
         assert isinstance(summary["success"], bool)
         assert summary["steps"] == 30 or summary["success"]
         assert summary["chunks"] == 1 + (summary["steps"] - 1) // 10
@@ -118,6 +120,7 @@ def test_a_rate_the_bundle_was_not_trained_for_is_refused(tiny_bundle, tmp_path)
         (["--task", "fold_laundry"], "unknown task", 2),  # a usage error, before anything loads
         (["--actions-per-chunk", "60"], "horizon", 1),
         (["--crossfade", "-1"], "--crossfade", 2),
+        (["--actions-per-chunk", "10", "--delay", "10"], "a delay of 10 ticks needs more actions per chunk", 1),
     ],
 )
 def test_bad_options_get_one_clear_error(tiny_bundle, tmp_path, args, message, code):

@@ -38,7 +38,8 @@ from kinrt_edge.robot.can_robot import CanRobot
 from kinrt_edge.robot.control_rate import resolve_control_hz
 from kinrt_edge.robot.motor_limits import load_motor_table
 from kinrt_edge.runtime.bundle import resolve_bundle
-from kinrt_edge.runtime.executor import CROSSFADE_STEPS, ChunkExecutor
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
+from kinrt_edge.runtime.executor import ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.runtime.remote_policy import RemotePolicy
 from kinrt_edge.safety import SafetyLayer
@@ -54,11 +55,7 @@ class RobotRunOptions:
     seed: int = 0
     max_steps: int | None = None
     control_hz: float | None = None  # --control-hz: must equal the table's [bus] control_hz (control_rate.py); None: the table's
-    actions_per_chunk: int = 25
-    lead_steps: int = 2  # the inference delay planned for, in ticks (sim: imposed; robot: the start of a measured estimate)
-    rtc: bool | None = None  # commit the actions run during the delay (None: if the model was trained for it)
-    synchronous: bool = False  # hold still at each switch until the next chunk is there
-    crossfade_steps: int = CROSSFADE_STEPS  # blend each new chunk into the running one over this many ticks (0: at once)
+    chunks: ChunkExecution = ChunkExecution()  # how chunks are executed, passed whole to the executor (always in real time)
     threads: int | None = None
     motors: Path | None = None  # motor table (default: the shipped one)
     can_interface: str = "socketcan"
@@ -280,11 +277,7 @@ def _run_episodes(policy, robot, safety, start_pose, bundle_dir, prompt, table, 
             robot,
             safety,
             control_hz=control_hz,
-            actions_per_chunk=options.actions_per_chunk,
-            lead_steps=options.lead_steps,
-            rtc=options.rtc,
-            synchronous=options.synchronous,
-            crossfade_steps=options.crossfade_steps,
+            chunks=options.chunks,
             max_rejected_chunks=options.max_rejected_chunks,
             realtime=True,
         ) as executor:

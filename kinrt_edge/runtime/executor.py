@@ -1,51 +1,50 @@
 """The chunk executor: observation -> policy -> safety -> one target per control tick. Shared by
 ``kinrt-edge run --sim`` and ``run --robot``.
 
-Timing, with A = ``actions_per_chunk`` and L = ``lead_steps``::
+How chunks are executed is one options object, :class:`ChunkExecution` (kinrt_edge/runtime/chunk_execution.py).
+Timing, with S = ``actions_per_chunk`` and d = ``delay``::
 
-    tick:        ... A-L ........ A | 0 ... A-L ........ A | 0 ...
-    current chunk   observe ->  switch  (new chunk from its index L)
+    tick:        ... S-d ........ S | 0 ... S-d ........ S | 0 ...
+    current chunk   observe ->  switch  (new chunk from its index d)
                     \\__ the next chunk is computed here, in a background thread __/
 
-The next chunk **is computed while the current one executes**: L ticks
-before the current chunk's A-th action, the executor reads the robot's state
+The next chunk **is computed while the current one executes**: d ticks
+before the current chunk's S-th action, the executor reads the robot's state
 and cameras and hands them to a worker thread, which runs the policy and the
-safety check. The new chunk's first L actions belong to ticks that have gone
-by when it arrives, so execution resumes from its index L (latency
+safety check. The new chunk's first d actions belong to ticks that have gone
+by when it arrives, so execution resumes from its index d (latency
 compensation: no jump back in time at the boundary). The safety check runs
 against the command that will really precede the new chunk (the current
-chunk's action A-1 and the speed into it), so the boundary is checked for
+chunk's action S-1 and the speed into it), so the boundary is checked for
 position, velocity and acceleration like any other step.
 
-**Real-time chunking** (``rtc``, for bundles whose graphs take it): the L
+**Real-time chunking** (``rtc``, for bundles whose graphs take it): the d
 actions that run between the observation and the switch are committed, so
 the executor hands them to the policy, which makes them the new chunk's
-first L actions and continues them (in-graph inpainting, or the model's own
+first d actions and continues them (in-graph inpainting, or the model's own
 prefix conditioning): the chunk it switches to starts where the robot is
-going, not where an unconditioned sample happens to start. L is the
-inference delay in ticks: fixed (``lead_steps``, what the sim imposes), or on
-the robot the p95 of the measured latency plus a tick (``adapt_lead``),
+going, not where an unconditioned sample happens to start. d is the
+inference delay in ticks: fixed (``delay``, what the sim imposes), or on
+the robot the p95 of the measured latency plus a tick (``adaptive_delay``),
 capped by the model's maximum delay. ``synchronous``: the robot instead holds
-still at the switch until the next chunk is there (L ticks in the sim) and
+still at the switch until the next chunk is there (d ticks in the sim) and
 runs it from its first action.
 
-**Crossfade** (``crossfade_steps`` K > 0, at most A): the new chunk's first K
+**Crossfade** (``crossfade`` K > 0, at most S): the new chunk's first K
 actions after the switch are blended with the current chunk's actions for the
 same ticks, the new one's weight rising linearly (1/(K+1) ... K/(K+1)), so a
 chunk that disagrees with the one before it takes over over K ticks instead of
 at once (a short form of ACT's temporal ensembling). It applies after any
 commitment, before the safety check, and never when synchronous (the robot
-has stopped, so there is no running plan to blend from). The executor's
-default is 0; ``run`` and ``eval`` blend over 10 ticks (RESULTS.md,
-"Crossfading the switch").
+has stopped, so there is no running plan to blend from).
 
-If the policy is late (``realtime``, inference longer than L ticks), the
-robot goes on with the current chunk's remaining actions (H > A + L leaves
+If the policy is late (``realtime``, inference longer than d ticks), the
+robot goes on with the current chunk's remaining actions (H > S + d leaves
 some); the new chunk is then re-checked from the actual last command and
 joined at the matching index. If the current chunk runs out, the last target
 is held (``starved_steps``). Without ``realtime`` (the simulator running as
 fast as it can), the executor waits for the worker at the switch instead, so
-results do not depend on the machine's speed; with ``lead_steps=0`` that is
+results do not depend on the machine's speed; with ``delay=0`` that is
 plain synchronous execution.
 
 A robot is anything with the :class:`Robot` methods (the simulator, the CAN
@@ -65,8 +64,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from kinrt_edge.core.errors import ObservationError, RobotMismatchError
-
-CROSSFADE_STEPS = 10  # run's and eval's default: smoother switches, the same success (RESULTS.md, "Crossfading the switch")
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
 
 
 class Robot(Protocol):
@@ -114,7 +112,7 @@ class PolicyLike(Protocol):
     # optional: ``failure() -> Exception | None``, checked every tick (a remote policy's dropped link stops the robot at once)
 
 
-def check_policy_fits(manifest, robot: Robot, control_hz: float, actions_per_chunk: int, lead_steps: int) -> None:
+def check_policy_fits(manifest, robot: Robot, control_hz: float, chunks: ChunkExecution) -> None:
     """Refuse a bundle that does not fit the robot or the loop, naming what differs and what to do."""
     names, robot_names = tuple(manifest.joint_names), tuple(robot.joint_names)
     if names != robot_names:
@@ -134,11 +132,12 @@ def check_policy_fits(manifest, robot: Robot, control_hz: float, actions_per_chu
             f"the policy was trained for {manifest.control_hz:g} Hz control but the loop "
             f"runs at {control_hz:g} Hz; use --control-hz {manifest.control_hz:g}"
         )
-    if not 0 <= lead_steps < actions_per_chunk or actions_per_chunk + lead_steps > manifest.horizon:  # s > d
+    actions, delay = chunks.actions_per_chunk, chunks.delay  # delay < actions: ChunkExecution's own check
+    if actions + delay > manifest.horizon:
         raise RobotMismatchError(
-            f"{actions_per_chunk} actions per chunk with a delay (lead) of {lead_steps} ticks do not fit "
-            f"the policy's horizon of {manifest.horizon}: need 0 <= delay < actions per chunk "
-            f"and actions + delay <= horizon (--actions-per-chunk between {lead_steps + 1} and {manifest.horizon - lead_steps})"
+            f"{actions} actions per chunk with a delay of {delay} ticks do not fit "
+            f"the policy's horizon of {manifest.horizon}: need actions + delay <= horizon "
+            f"(--actions-per-chunk between {delay + 1} and {manifest.horizon - delay})"
         )
     cameras = getattr(robot, "camera_names", None)  # a robot that cannot list them is checked at its first frame
     missing = [c for c in manifest.camera_names if cameras is not None and c not in cameras]
@@ -158,6 +157,7 @@ class EpisodeStats:
 
     control_hz: float
     realtime: bool
+    execution: ChunkExecution  # how the chunks were executed, recorded whole in the summary
     steps: int = 0
     chunks: int = 0
     rejected_chunks: int = 0
@@ -168,7 +168,7 @@ class EpisodeStats:
     starved_steps: int = 0  # ticks that held the last target: no action left at all
     waited_steps: int = 0  # synchronous: ticks held still at a switch while the next chunk was computed
     committed_chunks: int = 0  # chunks computed with the actions committed before their switch (real-time chunking)
-    leads: list[int] = field(default_factory=list)  # the inference delay (ticks) each chunk after the first was planned with
+    delays: list[int] = field(default_factory=list)  # the inference delay (ticks) each chunk after the first was planned with
     masked_camera_frames: int = 0  # camera frames missing (stale or stalled) and masked out of an observation
     interventions: Counter = field(default_factory=Counter)
     experts: Counter = field(default_factory=Counter)
@@ -189,6 +189,7 @@ class EpisodeStats:
     def summary(self) -> dict:
         jitter = self.jitter_ms()
         return {
+            "chunk_execution": self.execution.to_dict(),
             "steps": self.steps,
             "chunks": self.chunks,
             "rejected_chunks": self.rejected_chunks,
@@ -198,7 +199,7 @@ class EpisodeStats:
             "starved_steps": self.starved_steps,
             "waited_steps": self.waited_steps,
             "committed_chunks": self.committed_chunks,
-            "lead_steps": percentiles(self.leads, (50, 95)),
+            "delay": percentiles(self.delays, (50, 95)),  # as planned per chunk (ticks); the options' delay is the start
             "acceleration": None
             if not self.accelerations
             else {"p99": float(np.percentile(self.accelerations, 99)), "max": float(max(self.accelerations))},
@@ -248,15 +249,12 @@ def crossfade(actions: np.ndarray, start: int, running: np.ndarray) -> np.ndarra
 class ChunkExecutor:
     """Runs episodes of one policy on one robot; checks at construction that the two fit.
 
-    ``realtime``: pace ticks with the wall clock (always, on hardware). While it
-    runs, Python's thread switch interval is lowered to 1 ms so the control
-    thread wakes on time while the worker runs Python code (the safety layer).
-    ``lead_steps``: the inference delay planned for, in ticks (see the module
-    docstring); ``adapt_lead`` (default: on in real time) re-estimates it from
-    the measured latency after every chunk. ``rtc``: commit the actions of
-    that delay to the policy when its bundle takes them (default: when its
-    model was trained with prefix conditioning). ``synchronous``: hold still
-    while the next chunk is computed.
+    ``chunks``: how chunks are executed (:class:`ChunkExecution`: actions per
+    chunk, delay, real-time chunking, synchronous, crossfade, adaptive delay;
+    see the module docstring). ``realtime``: pace ticks with the wall clock
+    (always, on hardware). While it runs, Python's thread switch interval is
+    lowered to 1 ms so the control thread wakes on time while the worker runs
+    Python code (the safety layer).
     """
 
     LATENCY_WINDOW = 20  # chunks whose latency the adaptive delay looks at
@@ -268,16 +266,11 @@ class ChunkExecutor:
         safety: Safety,
         *,
         control_hz: float,
-        actions_per_chunk: int = 25,
-        lead_steps: int = 2,
+        chunks: ChunkExecution = ChunkExecution(),
         realtime: bool = True,
-        rtc: bool | None = None,
-        synchronous: bool = False,
-        adapt_lead: bool | None = None,
-        crossfade_steps: int = 0,
         max_rejected_chunks: int | None = 3,
     ):
-        check_policy_fits(policy.manifest, robot, control_hz, actions_per_chunk, lead_steps)
+        check_policy_fits(policy.manifest, robot, control_hz, chunks)
         if abs(safety.dt * control_hz - 1.0) > 1e-9:
             raise RobotMismatchError(
                 f"the safety layer checks steps of {safety.dt:g} s but the loop runs at "
@@ -286,17 +279,16 @@ class ChunkExecutor:
         self.policy, self.robot, self.safety = policy, robot, safety
         self.control_hz = float(control_hz)
         self.dt = 1.0 / self.control_hz
-        self.actions_per_chunk = actions_per_chunk
-        self.lead_steps = lead_steps
-        self.realtime = realtime
+        self.chunks, self.realtime = chunks, realtime
+        # what the options leave to the policy and the pacing, resolved once; ``delay`` then follows the latency
+        self.delay = chunks.delay
+        rtc = chunks.rtc
         if rtc is None:  # on for a model trained with prefix conditioning; inpainting is asked for (--rtc)
             rtc = (getattr(policy.manifest, "rtc", None) or {}).get("method") == "prefix_conditioning"
         self.max_delay = int(getattr(policy, "max_delay", 0)) if rtc else 0  # 0: nothing committed
-        self.synchronous = synchronous
-        if crossfade_steps < 0:
-            raise ValueError(f"crossfade_steps must be >= 0 (0: switch at once), got {crossfade_steps}")
-        self.crossfade_steps = 0 if synchronous else min(int(crossfade_steps), actions_per_chunk)  # done by the next switch
-        self.adapt_lead = realtime and not synchronous if adapt_lead is None else adapt_lead
+        self.crossfade = 0 if chunks.synchronous else min(chunks.crossfade, chunks.actions_per_chunk)  # done by the next switch
+        adaptive = chunks.adaptive_delay
+        self.adaptive_delay = realtime and not chunks.synchronous if adaptive is None else adaptive
         if max_rejected_chunks is not None and not (isinstance(max_rejected_chunks, int) and max_rejected_chunks >= 1):
             raise ValueError(f"max_rejected_chunks must be a whole number >= 1 (None: never stop), got {max_rejected_chunks!r}")
         self.max_rejected_chunks = max_rejected_chunks
@@ -336,17 +328,17 @@ class ChunkExecutor:
         stats.masked_camera_frames += len(self._cameras) - len(frames)
         return frames, state
 
-    def _next_lead(self, plan: _Plan) -> None:
+    def _next_delay(self, plan: _Plan) -> None:
         """The delay the next chunk is planned with: the p95 of the measured latency (policy + safety) plus a tick,
         in ticks, at most what the model takes committed and what the chunk leaves (s > d, s + d <= H)."""
-        if not self.adapt_lead:
+        if not self.adaptive_delay:
             return
         self._latencies_ms = [*self._latencies_ms, plan.timings_ms["infer"] + plan.timings_ms["safety"]][-self.LATENCY_WINDOW :]
         ticks = int(np.ceil(np.percentile(self._latencies_ms, 95) / (1e3 * self.dt))) + 1
-        cap = min(self.actions_per_chunk - 1, self.policy.manifest.horizon - self.actions_per_chunk)
+        cap = min(self.chunks.actions_per_chunk - 1, self.policy.manifest.horizon - self.chunks.actions_per_chunk)
         if self.max_delay:
             cap = min(cap, self.max_delay)
-        self.lead_steps = max(1, min(ticks, cap))
+        self.delay = max(1, min(ticks, cap))
 
     def run_episode(
         self,
@@ -362,7 +354,7 @@ class ChunkExecutor:
         ``seed`` makes the policy's sampling noise reproducible (chunk k uses a seed derived from it);
         ``on_step(tick, target)`` is called after each command (keep it cheap: it runs in the loop).
         """
-        stats = EpisodeStats(self.control_hz, self.realtime)
+        stats = EpisodeStats(self.control_hz, self.realtime, self.chunks)
         chunk_seed = (lambda k: None) if seed is None else (lambda k: seed * 100_003 + k)
         images, state = self._observe(stats)
         last_sent, last_step = state.copy(), np.zeros_like(state)  # at rest at the measured pose
@@ -371,7 +363,7 @@ class ChunkExecutor:
         if self._stop_for_rejections(plan, stats):
             return stats
         index = 0  # next safe target of ``plan`` to send
-        switch_at = min(self.actions_per_chunk, len(plan.safe.targets))  # where the next chunk takes over
+        switch_at = min(self.chunks.actions_per_chunk, len(plan.safe.targets))  # where the next chunk takes over
         pending: tuple[Future, int, int] | None = None  # (worker result, tick observed, offset it was checked at)
         clock = time.perf_counter()
         for tick in range(max_steps):
@@ -381,7 +373,7 @@ class ChunkExecutor:
                 if self._ready(future, tick - observed - 1):
                     pending = None
                     # raw[0] was meant for the tick right after the observation; a synchronous robot held still since
-                    offset = 0 if self.synchronous else tick - observed - 1
+                    offset = 0 if self.chunks.synchronous else tick - observed - 1
                     new = future.result()
                     if offset != checked_at:  # joined later than planned: check from what was really sent
                         stats.late_switches += 1
@@ -391,12 +383,12 @@ class ChunkExecutor:
                         self._start_chunk(plan, last_sent, stats)
                         if self._stop_for_rejections(plan, stats):
                             break  # the rejected chunk holds the pose; the owner parks the robot
-                        switch_at = min(self.actions_per_chunk, len(plan.safe.targets))
-                elif self.synchronous:
+                        switch_at = min(self.chunks.actions_per_chunk, len(plan.safe.targets))
+                elif self.chunks.synchronous:
                     stats.waited_steps += 1
                 else:
                     stats.late_steps += 1
-            if pending is not None and self.synchronous and index >= switch_at:
+            if pending is not None and self.chunks.synchronous and index >= switch_at:
                 target = last_sent  # the robot waits for its next chunk
             elif index < len(plan.safe.targets):
                 target = plan.safe.targets[index]
@@ -413,7 +405,7 @@ class ChunkExecutor:
                 on_step(tick, target)
             if stop_when is not None and stop_when():
                 break
-            if pending is None and index >= switch_at - (0 if self.synchronous else self.lead_steps):
+            if pending is None and index >= switch_at - (0 if self.chunks.synchronous else self.delay):
                 pending = self._submit_next(plan, index, switch_at, prompt, chunk_seed(stats.chunks), last_sent, last_step, tick, stats)
             if self.realtime:
                 delay = clock + (tick + 1) * self.dt - time.perf_counter()
@@ -448,7 +440,7 @@ class ChunkExecutor:
         imposed delay (synchronous: the robot holds still that long), waiting for the worker if need be."""
         if self.realtime:
             return future.done()
-        return not self.synchronous or elapsed >= self.lead_steps
+        return not self.chunks.synchronous or elapsed >= self.delay
 
     def _submit_next(self, plan, index, switch_at, prompt, seed, last_sent, last_step, tick, stats) -> tuple[Future, int, int]:
         """Observe and hand the next chunk to the worker, to follow what will precede it: target switch_at-1 and the
@@ -464,11 +456,11 @@ class ChunkExecutor:
                 committed = targets[index : index + min(ahead, self.max_delay)]
                 stats.committed_chunks += 1
         else:
-            ahead, boundary, speed = 0, last_sent, (0.0 if self.synchronous else 1.0) * last_step / self.dt
+            ahead, boundary, speed = 0, last_sent, (0.0 if self.chunks.synchronous else 1.0) * last_step / self.dt
         after = max(index, switch_at)  # the current chunk's target for the new chunk's first tick
-        if self.crossfade_steps and after < len(plan.safe.targets):
-            running = plan.safe.targets[after : after + self.crossfade_steps]
-        stats.leads.append(ahead)
+        if self.crossfade and after < len(plan.safe.targets):
+            running = plan.safe.targets[after : after + self.crossfade]
+        stats.delays.append(ahead)
         future = self._pool.submit(self._plan, images, state, prompt, seed, ahead, boundary, speed, committed, running)
         return future, tick, ahead
 
@@ -481,7 +473,7 @@ class ChunkExecutor:
         return _Plan(plan.raw, offset, safe, plan.expert, timings, plan.policy_raw)
 
     def _start_chunk(self, plan: _Plan, last_sent: np.ndarray, stats: EpisodeStats) -> None:
-        self._next_lead(plan)
+        self._next_delay(plan)
         stats.chunks += 1
         stats.experts[plan.expert] += 1
         for stage, ms in plan.timings_ms.items():

@@ -12,8 +12,9 @@ studied on a fast one and the figures do not depend on the machine. The methods:
   async+inpaint    the same, the d committed actions inpainted into the chunk by the graph (--plain bundle)
   async+rtc        the same, with a model trained with training-time RTC (--rtc bundle)
 
-``--crossfade K``: every method but synchronous blends each new chunk into the running one over K ticks after
-the switch (the executor's ``crossfade_steps``; default 0 here, so earlier tables reproduce).
+Every other chunk-execution option is the CLI's default (kinrt_edge/runtime/chunk_execution.py); ``--crossfade K``
+changes one: every method but synchronous blends each new chunk into the running one over K ticks after the switch
+(``--crossfade 0`` reproduces the tables made before crossfading).
 
 A cell needs S > d (S actions run per chunk) and S + d <= horizon. Per cell: success per task and on
 average, the largest joint jump at a switch (sent, as asked of the safety layer, and in the policy's own
@@ -28,10 +29,12 @@ import argparse
 import itertools
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
 
 METHODS = ("synchronous", "async", "async+inpaint", "async+rtc")
 
@@ -45,6 +48,19 @@ class Cell:
     @property
     def name(self) -> str:
         return f"{self.method}_d{self.delay}_s{self.actions_per_chunk}"
+
+    def chunks(self, base: ChunkExecution) -> ChunkExecution:
+        """``base`` with this cell's delay, actions per chunk and method; a synchronous robot has stopped, so it has
+        nothing to crossfade from (0 recorded, as the executor does it)."""
+        synchronous = self.method == "synchronous"
+        return replace(
+            base,
+            actions_per_chunk=self.actions_per_chunk,
+            delay=self.delay,
+            rtc=self.method in ("async+inpaint", "async+rtc"),
+            synchronous=synchronous,
+            crossfade=0 if synchronous else base.crossfade,
+        )
 
 
 def cells(methods, delays, chunks, horizon: int) -> list[Cell]:
@@ -60,30 +76,26 @@ def run_cell(
     seed: int,
     out_dir: Path,
     max_steps: int | None = None,
-    crossfade_steps: int = 0,
+    base: ChunkExecution = ChunkExecution(),
 ) -> dict:
     """One cell's episodes (in a worker process: one ONNX Runtime thread) -> its figures."""
     from rich.console import Console
 
     from kinrt_edge.sim.run import SimRunOptions, run_sim
 
-    crossfade_steps = 0 if cell.method == "synchronous" else crossfade_steps  # a robot that stopped has nothing to blend from
+    chunks = cell.chunks(base)
     options = SimRunOptions(
         tasks=tasks,
         episodes=episodes,
         seed=seed,
         max_steps=max_steps,
-        actions_per_chunk=cell.actions_per_chunk,
-        lead_steps=cell.delay,
-        rtc=cell.method in ("async+inpaint", "async+rtc"),
-        synchronous=cell.method == "synchronous",
-        crossfade_steps=crossfade_steps,
+        chunks=chunks,
         realtime=False,
         threads=1,
         out_dir=out_dir / cell.name,
     )
     summaries = run_sim(bundle, options, Console(quiet=True))
-    return {"cell": cell.__dict__, "bundle": str(bundle), "crossfade_steps": crossfade_steps, **figures(summaries)}
+    return {"cell": cell.__dict__, "bundle": str(bundle), "chunk_execution": chunks.to_dict(), **figures(summaries)}
 
 
 def figures(summaries: list[dict]) -> dict:
@@ -139,14 +151,7 @@ def plot(results: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    from kinrt_edge.core.fsio import write_json
-    from kinrt_edge.core.tasks import resolve_tasks
-    from kinrt_edge.runtime.bundle import load_bundle
-
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--plain", type=Path, required=True, help="bundle of a model trained without RTC (its graphs inpaint)")
     parser.add_argument("--rtc", type=Path, help="bundle of a model trained with --rtc-max-delay (the async+rtc rows)")
@@ -162,23 +167,27 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--plot", type=Path)
     parser.add_argument("--data", type=Path, help="demonstrations: their largest per-step change, beside the jumps")
     parser.add_argument("--max-steps", type=int, help="control ticks per episode (default: each task's budget)")
-    parser.add_argument("--crossfade", type=int, default=0, help="blend each new chunk in over K ticks (not synchronous)")
-    args = parser.parse_args(argv)
+    parser.add_argument(
+        "--crossfade", type=int, default=ChunkExecution().crossfade, help="blend each new chunk in over K ticks (not synchronous)"
+    )
+    return parser
+
+
+def _methods(args, parser: argparse.ArgumentParser, plain) -> list[str]:
+    """The methods asked for that the bundles can run (async+rtc needs --rtc; async+inpaint a bundle that inpaints)."""
     methods = [m for m in args.methods.split(",") if m != "async+rtc" or args.rtc is not None]
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         parser.error(f"unknown methods {unknown}; choose from {', '.join(METHODS)}")
-    plain = load_bundle(args.plain)
     if plain.rtc is None and "async+inpaint" in methods:  # it would run as async, silently: leave the rows out
         methods.remove("async+inpaint")
         print(f"{args.plain} was exported before real-time chunking: no async+inpaint rows (re-export it)")
-    if args.rtc is not None and (load_bundle(args.rtc).rtc or {}).get("method") != "prefix_conditioning":
-        parser.error(f"--rtc {args.rtc}: not a model trained with --rtc-max-delay (its manifest's rtc.method)")
-    horizon = plain.horizon
-    todo = cells(methods, [int(d) for d in args.delays.split(",")], [int(s) for s in args.chunks.split(",")], horizon)
-    tasks = resolve_tasks(args.task)
-    console = Console()
-    # spawned, not forked: a child forked from a process that already rendered (EGL) hangs in its first render
+    return methods
+
+
+def _run_cells(todo: list[Cell], args, tasks: tuple[str, ...], base: ChunkExecution, console) -> list[dict]:
+    """Every cell in spawned workers (a child forked from a process that already rendered with EGL hangs in its first
+    render), printed as it comes."""
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [
             pool.submit(
@@ -190,7 +199,7 @@ def main(argv: list[str] | None = None) -> None:
                 args.seed,
                 args.out,
                 args.max_steps,
-                args.crossfade,
+                base,
             )
             for c in todo
         ]
@@ -199,19 +208,17 @@ def main(argv: list[str] | None = None) -> None:
             results.append(future.result())
             r = results[-1]
             console.print(f"{r['cell']} {100 * r['average_success']:.1f} % max jump {r['max_jump_sent']:.3f}")
-    report = {
-        "seed": args.seed,
-        "episodes_per_task": args.episodes,
-        "tasks": list(tasks),
-        "crossfade_steps": args.crossfade,
-        "cells": results,
-    }
-    if args.data is not None:
-        report["demonstration_max_step"] = demonstration_step(args.data)
-    table = Table(title=f"success against delay ({args.episodes} episodes per task, seeds {args.seed}..)")
+    return results
+
+
+def _print_table(report: dict, console) -> None:
+    from rich.table import Table
+
+    tasks = report["tasks"]
+    table = Table(title=f"success against delay ({report['episodes_per_task']} episodes per task, seeds {report['seed']}..)")
     for column in ("method", "S", "d", "avg %", *tasks, "max jump", "accel p99", "interv/ep"):
         table.add_column(column.replace("_", " "))
-    for r in results:
+    for r in report["cells"]:
         c = r["cell"]
         table.add_row(
             c["method"],
@@ -224,6 +231,40 @@ def main(argv: list[str] | None = None) -> None:
             f"{r['interventions_per_episode']:.1f}",
         )
     console.print(table)
+
+
+def main(argv: list[str] | None = None) -> None:
+    from rich.console import Console
+
+    from kinrt_edge.core.errors import ConfigError
+    from kinrt_edge.core.fsio import write_json
+    from kinrt_edge.core.tasks import resolve_tasks
+    from kinrt_edge.runtime.bundle import load_bundle
+
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        base = ChunkExecution(crossfade=args.crossfade)  # the CLI's defaults for the rest, refused before any cell runs
+    except ConfigError as err:
+        parser.error(str(err))
+    plain = load_bundle(args.plain)
+    methods = _methods(args, parser, plain)
+    if args.rtc is not None and (load_bundle(args.rtc).rtc or {}).get("method") != "prefix_conditioning":
+        parser.error(f"--rtc {args.rtc}: not a model trained with --rtc-max-delay (its manifest's rtc.method)")
+    todo = cells(methods, [int(d) for d in args.delays.split(",")], [int(s) for s in args.chunks.split(",")], plain.horizon)
+    tasks = resolve_tasks(args.task)
+    console = Console()
+    results = _run_cells(todo, args, tasks, base, console)
+    report = {
+        "seed": args.seed,
+        "episodes_per_task": args.episodes,
+        "tasks": list(tasks),
+        "chunk_execution": base.to_dict(),  # each cell's own, with its method, delay and S, is in the cell
+        "cells": results,
+    }
+    if args.data is not None:
+        report["demonstration_max_step"] = demonstration_step(args.data)
+    _print_table(report, console)
     if args.json:
         write_json(args.json, report)
     if args.plot:

@@ -102,12 +102,11 @@ def evaluate(
         if data_dir is not None and labels_path is not None:
             entry["router"] = router_accuracy(Path(bundle), data_dir, labels_path)
         results[name] = entry
-    executor = {k: getattr(options, k) for k in ("actions_per_chunk", "lead_steps", "rtc", "synchronous", "crossfade_steps")}
     report = {
         "episodes_per_task": options.episodes,
         "seed": options.seed,
         "tasks": list(options.tasks),
-        "executor": executor,  # how chunks were switched: the same for every bundle
+        "chunk_execution": options.chunks.to_dict(),  # how chunks were executed: the same for every bundle
         "bundles": results,
     }
     _print(report, console)

@@ -2,7 +2,7 @@
 
     python -m kinrt_edge.sim.paired_gate REFERENCE VARIANT --episodes 30 --seed 10000 --jobs 2 [--json gate.json]
 
-Both bundles run every task's held-out seeds in the unpaced sim (the executor's defaults, one ONNX Runtime
+Both bundles run every task's held-out seeds in the unpaced sim (the same chunk execution, by default the CLI's; one ONNX Runtime
 thread per worker); episode (task, seed) of one is paired with the same episode of the other. Paired binary
 outcomes are compared with McNemar's exact test: only the discordant pairs count (b: the reference succeeds
 and the variant fails; c: the other way), and under "no difference" each is a fair coin, so
@@ -20,6 +20,8 @@ import multiprocessing
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
 
 ALPHA = 0.05
 
@@ -68,13 +70,17 @@ def pair(reference: list[dict], variant: list[dict]) -> dict:
     }
 
 
-def run_task(bundle: Path, task: str, episodes: int, seed: int, out_dir: Path, max_steps: int | None) -> list[dict]:
+def run_task(
+    bundle: Path, task: str, episodes: int, seed: int, out_dir: Path, max_steps: int | None, chunks: ChunkExecution = ChunkExecution()
+) -> list[dict]:
     """One bundle's episodes of one task (in a worker process: one ONNX Runtime thread)."""
     from rich.console import Console
 
     from kinrt_edge.sim.run import SimRunOptions, run_sim
 
-    options = SimRunOptions(tasks=(task,), episodes=episodes, seed=seed, max_steps=max_steps, realtime=False, threads=1, out_dir=out_dir)
+    options = SimRunOptions(
+        tasks=(task,), episodes=episodes, seed=seed, max_steps=max_steps, chunks=chunks, realtime=False, threads=1, out_dir=out_dir
+    )
     return run_sim(bundle, options, Console(quiet=True))
 
 
@@ -87,18 +93,26 @@ def run_gate(
     out_dir: Path,
     jobs: int = 2,
     max_steps: int | None = None,
+    chunks: ChunkExecution = ChunkExecution(),
 ) -> dict:
     """Both bundles on the same episodes, (bundle, task) pairs spread over ``jobs`` spawned workers: the report."""
     runs = {"reference": reference, "variant": variant}
     # spawned, not forked: a child forked from a process that already rendered (EGL) hangs in its first render
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {
-            (name, task): pool.submit(run_task, path, task, episodes, seed, out_dir / name / task, max_steps)
+            (name, task): pool.submit(run_task, path, task, episodes, seed, out_dir / name / task, max_steps, chunks)
             for (name, path), task in itertools.product(runs.items(), tasks)
         }
         summaries = {name: [s for (n, _), f in futures.items() if n == name for s in f.result()] for name in runs}
     report = pair(summaries["reference"], summaries["variant"])
-    return {"reference": str(reference), "variant": str(variant), "seed": seed, "episodes_per_task": episodes, **report}
+    return {
+        "reference": str(reference),
+        "variant": str(variant),
+        "seed": seed,
+        "episodes_per_task": episodes,
+        "chunk_execution": chunks.to_dict(),  # the same for both bundles
+        **report,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,7 +21,8 @@ from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.core.fsio import write_json
 from kinrt_edge.core.text import shorten
 from kinrt_edge.runtime.bundle import resolve_bundle
-from kinrt_edge.runtime.executor import CROSSFADE_STEPS, ChunkExecutor
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
+from kinrt_edge.runtime.executor import ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.safety import SafetyLayer
 from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim
@@ -36,11 +37,7 @@ class SimRunOptions:
     seed: int = 0
     max_steps: int | None = None  # default: the task's budget
     control_hz: float | None = None  # default: the bundle's rate
-    actions_per_chunk: int = 25
-    lead_steps: int = 2  # the inference delay planned for, in ticks (sim: imposed; robot: the start of a measured estimate)
-    rtc: bool | None = None  # commit the actions run during the delay (None: if the model was trained for it)
-    synchronous: bool = False  # hold still at each switch until the next chunk is there
-    crossfade_steps: int = CROSSFADE_STEPS  # blend each new chunk into the running one over this many ticks (0: at once)
+    chunks: ChunkExecution = ChunkExecution()  # how chunks are executed, passed whole to the executor
     realtime: bool = True
     threads: int | None = None
     record: Path | None = None
@@ -128,11 +125,7 @@ def _run_task(
         sim,
         safety,
         control_hz=control_hz,
-        actions_per_chunk=options.actions_per_chunk,
-        lead_steps=options.lead_steps,
-        rtc=options.rtc,
-        synchronous=options.synchronous,
-        crossfade_steps=options.crossfade_steps,
+        chunks=options.chunks,
         realtime=options.realtime,
     ) as executor:
         for episode in range(options.episodes):

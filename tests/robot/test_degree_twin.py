@@ -27,6 +27,7 @@ from kinrt_edge.robot.approach import plan_approach, run_approach
 from kinrt_edge.robot.calibration_store import robot_table_path
 from kinrt_edge.robot.can_robot import CanRobot
 from kinrt_edge.robot.run import load_robot_table
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
 from kinrt_edge.runtime.executor import ChunkExecutor
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.safety.layer import SafetyLayer
@@ -130,7 +131,9 @@ def test_a_degree_twin_drives_the_virtual_robot_to_the_radian_bundles_setpoints(
         # from rest (above the workspace box) to the URDF home pose, where the policy's chunks are accepted
         run_approach(robot, plan_approach(robot.read_state(), safety.robot.home, safety, "URDF home"), safety)
         robot.take_trace()
-        with ChunkExecutor(both, robot, safety, control_hz=HZ, actions_per_chunk=10, max_rejected_chunks=None) as executor:
+        with ChunkExecutor(
+            both, robot, safety, control_hz=HZ, chunks=ChunkExecution(actions_per_chunk=10, crossfade=0), max_rejected_chunks=None
+        ) as executor:
             stats = executor.run_episode("press the button", 60, seed=0)
         sent = robot.take_trace()["targets"]
     finally:

@@ -16,6 +16,7 @@ from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.core.joints import JOINT_NAMES
 from kinrt_edge.robot.can_robot import CanRobot
 from kinrt_edge.robot.run import RobotRunOptions, run_robot
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.serving.runner import BackgroundServer
 from kinrt_edge.serving.serve import ServeOptions, make_server
@@ -68,7 +69,7 @@ def opened(monkeypatch) -> list:
 def run(url: str | None, tmp_path, bundle=None, output: io.StringIO | None = None, **options) -> list[dict]:
     """`run --robot virtual --policy URL` (None: the bundle here), 10 actions per chunk; its console to ``output``."""
     console = Console(file=output or io.StringIO(), width=400)
-    defaults = dict(robot="virtual", prompt="press the button", policy=url, max_steps=10, actions_per_chunk=10)
+    defaults = dict(robot="virtual", prompt="press the button", policy=url, max_steps=10, chunks=ChunkExecution(actions_per_chunk=10))
     return run_robot(bundle, RobotRunOptions(**{**defaults, "out_dir": tmp_path / "runs", "policy_timeout_s": 10.0, **options}), console)
 
 

@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 from kinrt_edge.cli import app
 from kinrt_edge.core.joints import CAMERA_NAMES
 from kinrt_edge.core.tasks import PROMPTS
+from kinrt_edge.runtime.chunk_execution import ChunkExecution
 
 runner = CliRunner()
 
@@ -41,6 +42,7 @@ def test_a_short_virtual_robot_episode_writes_its_summary(tiny_bundle, tmp_path)
     summary = json.loads((out / "robot_episode0.json").read_text())
     assert summary["robot"] == "virtual" and summary["prompt"] == "press the button"
     assert summary["steps"] == 20 and summary["chunks"] == 2
+    assert summary["chunk_execution"] == ChunkExecution(actions_per_chunk=10).to_dict()  # the flags, whole
     assert summary["control_period"]["paced"] is True and summary["control_period"]["jitter_ms"]["p99"] >= 0
     assert summary["latency_ms"]["infer"]["p50"] > 0
     bridge = summary["bridge"]
