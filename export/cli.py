@@ -8,6 +8,7 @@ when it runs, and a missing extra is one line naming the install.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import tempfile
 from pathlib import Path
@@ -27,6 +28,7 @@ from kinrt_edge.cli_support import (
     StateModeName,
     clear_errors,
     console,
+    flag_group,
 )
 from kinrt_edge.core.errors import ExportError
 from kinrt_edge.plugins import missing_extra
@@ -133,74 +135,97 @@ def cluster(
     out.print(f"wrote {output}")
 
 
+# The flags that make a TrainConfig (export/train.py, imported only when `train` runs): field -> (type, option).
+TRAIN_FLAGS: dict[str, tuple[object, object]] = {
+    "preset": (PresetName, lambda: typer.Option("demo", help="Model preset.")),
+    "routing": (
+        RoutingName,
+        lambda: typer.Option("kinrt", help="kinrt (supervised router), implicit (action loss only) or dense (no experts)."),
+    ),
+    "steps": (int, lambda: typer.Option(9000, min=1, help="Optimizer steps (9,000: about an hour on one core here).")),
+    "batch_size": (int, lambda: typer.Option(32, min=1, help="Frames per optimizer step.")),
+    "lr": (float, lambda: typer.Option(1.5e-3, min=0.0, help="Peak learning rate (linear warmup, cosine decay to 10 %).")),
+    "alpha": (float, lambda: typer.Option(0.5, min=0.0, max=1.0, help="Balanced sampling coefficient (kinrt routing only).")),
+    "router_loss_coef": (float, lambda: typer.Option(0.05, min=0.0, help="Weight of the supervised router cross-entropy.")),
+    "router_noise_std": (
+        float,
+        lambda: typer.Option(1.0, "--router-noise", min=0.0, help="Std of the exploration noise on router logits (training only)."),
+    ),
+    "router_temperature": (float, lambda: typer.Option(1.0, "--temperature", min=1e-6, help="Router softmax temperature.")),
+    "ema_decay": (
+        float,
+        lambda: typer.Option(0.999, min=0.0, max=0.99999, help="The checkpoint holds this EMA of the weights (0: the raw weights)."),
+    ),
+    "seed": (int, lambda: typer.Option(0, help="Seed of the initialisation, the sampler and the flow-matching noise.")),
+    "rtc_max_delay": (
+        int,
+        lambda: typer.Option(
+            0, min=0, help="Training-time real-time chunking: give each chunk's first d <= D actions clean (flow time 0), not in the loss."
+        ),
+    ),
+    "rtc_delays": (
+        str,
+        lambda: typer.Option(
+            "uniform",
+            help="How --rtc-max-delay's d is drawn: uniform over 0..D; exponential, P(d) ~ e^-d; mixed, 0 half the time, else 1..D.",
+        ),
+    ),
+    "rtc_prefix_noise": (
+        float,
+        lambda: typer.Option(
+            0.0, help="With --rtc-max-delay: std of a per-sample offset and drift added to the committed actions (normalized units)."
+        ),
+    ),
+    "rtc_noise_recovery": (
+        int,
+        lambda: typer.Option(
+            0,
+            help="With --rtc-prefix-noise: over how many actions after the commitments the target fades from their offset back to the demonstration.",
+        ),
+    ),
+    "norm_stats": (
+        str,
+        lambda: typer.Option(
+            "computed",
+            help="computed from the frames, or dataset: a LeRobot dataset's own meta/stats.json (state; absolute action joints).",
+        ),
+    ),
+}
+
+
+@flag_group("config", TRAIN_FLAGS, dict)
 def train_cmd(
     data: Path = typer.Argument(..., help="Dataset folder written by `kinrt-edge collect`, or a LeRobot v2.1/v3.0 dataset folder."),
     labels: Optional[Path] = typer.Option(None, help="labels.npz from `kinrt-edge cluster` (needed by --routing kinrt)."),
-    preset: PresetName = typer.Option("demo", help="Model preset."),
     output: Path = typer.Option(Path("ckpt.pt"), "-o", "--output", help="Checkpoint to write (plus <output>.state to resume)."),
-    routing: RoutingName = typer.Option("kinrt", help="kinrt (supervised router), implicit (action loss only) or dense (no experts)."),
-    steps: int = typer.Option(9000, min=1, help="Optimizer steps (9,000: about an hour on one core here)."),
-    batch_size: int = typer.Option(32, min=1, help="Frames per optimizer step."),
-    lr: float = typer.Option(1.5e-3, min=0.0, help="Peak learning rate (linear warmup, cosine decay to 10 %)."),
-    alpha: float = typer.Option(0.5, min=0.0, max=1.0, help="Balanced sampling coefficient (kinrt routing only)."),
-    router_loss_coef: float = typer.Option(0.05, min=0.0, help="Weight of the supervised router cross-entropy."),
-    router_noise: float = typer.Option(1.0, min=0.0, help="Std of the exploration noise on router logits (training only)."),
-    temperature: float = typer.Option(1.0, min=1e-6, help="Router softmax temperature."),
-    ema_decay: float = typer.Option(0.999, min=0.0, max=0.99999, help="The checkpoint holds this EMA of the weights (0: the raw weights)."),
-    seed: int = typer.Option(0, help="Seed of the initialisation, the sampler and the flow-matching noise."),
+    config: dict = None,  # TRAIN_FLAGS: the TrainConfig's fields, one flag each
     threads: Optional[int] = typer.Option(None, min=1, help="torch threads (default: all cores)."),
     resume: bool = typer.Option(False, help="Continue from <output>.state if it exists."),
     force: bool = typer.Option(False, help="Replace an existing KinRT checkpoint at -o (and its .state). Any other file there is refused."),
     init_from: Optional[Path] = typer.Option(
         None, help="Fine-tune: start from this checkpoint's weights (same preset and routing), a fresh optimizer and schedule."
     ),
-    rtc_max_delay: int = typer.Option(
-        0, min=0, help="Training-time real-time chunking: give each chunk's first d <= D actions clean (flow time 0), not in the loss."
-    ),
-    rtc_delays: str = typer.Option(
-        "uniform", help="How --rtc-max-delay's d is drawn: uniform over 0..D; exponential, P(d) ~ e^-d; mixed, 0 half the time, else 1..D."
-    ),
-    rtc_prefix_noise: float = typer.Option(
-        0.0, help="With --rtc-max-delay: std of a per-sample offset and drift added to the committed actions (normalized units)."
-    ),
-    rtc_noise_recovery: int = typer.Option(
-        0,
-        help="With --rtc-prefix-noise: over how many actions after the commitments the target fades from their offset back to the demonstration.",
-    ),
     lerobot_camera: Optional[list[str]] = lerobot_camera_option(),
     lerobot_state: str = typer.Option("observation.state", help=STATE_HELP),
     lerobot_action: str = typer.Option("action", help=ACTION_HELP),
     units: str = typer.Option("auto", help=UNITS_HELP),
-    norm_stats: str = typer.Option(
-        "computed",
-        help="computed from the frames, or dataset: a LeRobot dataset's own meta/stats.json (state; absolute action joints).",
-    ),
 ):
     """Train a KinRT policy (flow matching + supervised router + balanced sampling) on CPU."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
     from export.train import TrainConfig, check_train_output, train
 
     check_train_output(output, force, resume)  # before the data is loaded
-    tc = TrainConfig(
-        preset=preset,
-        routing=routing,
-        steps=steps,
-        batch_size=batch_size,
-        lr=lr,
-        alpha=alpha,
-        router_loss_coef=router_loss_coef,
-        router_noise_std=router_noise,
-        router_temperature=temperature,
-        ema_decay=ema_decay,
-        seed=seed,
-        rtc_max_delay=rtc_max_delay,
-        rtc_delays=rtc_delays,
-        rtc_prefix_noise=rtc_prefix_noise,
-        rtc_noise_recovery=rtc_noise_recovery,
-        norm_stats=norm_stats,
-    )
+    tc = TrainConfig(**config)
     keys = lerobot_keys(lerobot_camera, lerobot_state, lerobot_action, units)
+    with _train_progress(tc.steps) as show:
+        ckpt = train(data, labels, output, tc, resume=resume, progress=show, threads=threads, keys=keys, init_from=init_from)
+    console.print(f"wrote {output} ({ckpt.extra['step']} steps, {tc.routing} routing)")
+
+
+@contextlib.contextmanager
+def _train_progress(steps: int):
+    """A progress bar fed by train()'s per-step reports; a log that is not a terminal gets a line every 50 steps."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
     with Progress(
         TextColumn("[bold]train"),
         BarColumn(),
@@ -218,8 +243,7 @@ def train_cmd(
             if not console.is_terminal and r["step"] % 50 == 0:  # logs to a file get a line now and then
                 console.print(f"step {r['step']}/{steps} {info} ({r['seconds']:.0f} s)")
 
-        ckpt = train(data, labels, output, tc, resume=resume, progress=show, threads=threads, keys=keys, init_from=init_from)
-    console.print(f"wrote {output} ({ckpt.extra['step']} steps, {routing} routing)")
+        yield show
 
 
 def export_cmd(
@@ -279,33 +303,17 @@ def export_cmd(
     """Fold the router and each top-1 expert into ONNX graphs, check parity against torch, write a bundle."""
     import os
 
-    from export import bundle_writer, sources, tokenizer_file
+    from export import bundle_writer
     from export.exporter import export_bundle
     from export.quantize import quantize_bundle
 
     output = Path(os.path.abspath(output))  # `-o .` too has a parent to stage in
-    if tokenizer is not None and checkpoint_tokenizer:
-        raise typer.BadParameter("--tokenizer and --checkpoint-tokenizer exclude each other; pass one")
-    if tokenizer is None and not checkpoint_tokenizer and (tokenizer := tokenizer_file.beside_checkpoint(checkpoint)) is not None:
-        console.print(
-            f"using the tokenizer {tokenizer} found next to the checkpoint "
-            "(--tokenizer FILE to choose another, --checkpoint-tokenizer to keep the checkpoint's own)"
-        )
+    tokenizer = _export_tokenizer(checkpoint, tokenizer, checkpoint_tokenizer)
     if fidelity_data is not None and not quantize:
         raise typer.BadParameter("--fidelity-data checks a quantized variant; pass --quantize METHOD with it")
     bundle_writer.check_target(output, force)  # only a bundle or an empty folder is replaced; refused before any work
     bundle_writer.remove_stale_staging(output, ("fp32", *bundle_writer.STAGING_KINDS))
-    source = sources.detect(checkpoint)
-    console.print(f"{checkpoint}: {source.kind.value}")
-    if source.kind is not sources.SourceKind.KINRT_EDGE:
-        if tokenizer is None:
-            raise ExportError(
-                f"a {source.kind.value} prompts with PaliGemma's SentencePiece tokenizer: pass --tokenizer paligemma_tokenizer.model "
-                "(openpi's file, gs://big_vision/paligemma_tokenizer.model), or put it next to the checkpoint"
-            )
-        with console.status("reading the checkpoint"):
-            checkpoint = sources.load_source(source, asset_id=asset_id, action_mode=action_mode, vit_heads=vit_heads)
-        console.print(sources.describe(checkpoint.config))
+    checkpoint = _read_checkpoint(checkpoint, tokenizer, asset_id=asset_id, action_mode=action_mode, vit_heads=vit_heads)
     output.parent.mkdir(parents=True, exist_ok=True)
     with console.status("exporting") as status, tempfile.TemporaryDirectory(dir=output.parent, prefix=f".{output.name}.fp32-") as tmp:
         fp32_dir = Path(tmp) / "fp32" if quantize else output
@@ -328,6 +336,44 @@ def export_cmd(
             manifest = quantize_bundle(
                 fp32_dir, output, method=quantize, force=force, progress=lambda msg: status.update(msg), fidelity_data=fidelity_data
             )
+    _print_export(manifest, output, steps, quantize)
+
+
+def _export_tokenizer(checkpoint: Path, tokenizer: Optional[Path], checkpoint_tokenizer: bool) -> Optional[Path]:
+    """--tokenizer, else a tokenizer model next to the checkpoint (said so), unless --checkpoint-tokenizer keeps its own."""
+    from export import tokenizer_file
+
+    if tokenizer is not None and checkpoint_tokenizer:
+        raise typer.BadParameter("--tokenizer and --checkpoint-tokenizer exclude each other; pass one")
+    if tokenizer is None and not checkpoint_tokenizer and (tokenizer := tokenizer_file.beside_checkpoint(checkpoint)) is not None:
+        console.print(
+            f"using the tokenizer {tokenizer} found next to the checkpoint "
+            "(--tokenizer FILE to choose another, --checkpoint-tokenizer to keep the checkpoint's own)"
+        )
+    return tokenizer
+
+
+def _read_checkpoint(checkpoint: Path, tokenizer: Optional[Path], **options):
+    """A KinRT checkpoint stays a path (the exporter reads it); an openpi / LeRobot / JAX one is read here (``options``:
+    asset_id, action_mode, vit_heads) and needs the SentencePiece tokenizer it prompts with."""
+    from export import sources
+
+    source = sources.detect(checkpoint)
+    console.print(f"{checkpoint}: {source.kind.value}")
+    if source.kind is sources.SourceKind.KINRT_EDGE:
+        return checkpoint
+    if tokenizer is None:
+        raise ExportError(
+            f"a {source.kind.value} prompts with PaliGemma's SentencePiece tokenizer: pass --tokenizer paligemma_tokenizer.model "
+            "(openpi's file, gs://big_vision/paligemma_tokenizer.model), or put it next to the checkpoint"
+        )
+    with console.status("reading the checkpoint"):
+        loaded = sources.load_source(source, **options)
+    console.print(sources.describe(loaded.config))
+    return loaded
+
+
+def _print_export(manifest, output: Path, steps: int, quantize: Optional[str]) -> None:
     parity = manifest.parity
     console.print(
         f"wrote {output}: prefix + {manifest.num_experts} expert graphs, T={steps}; parity max abs err "
