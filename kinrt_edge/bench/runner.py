@@ -113,26 +113,38 @@ def run(spec: BenchSpec, progress: Callable[[str], None] = lambda msg: None) -> 
                 policy.close()
 
 
+@dataclass
+class _Measured:
+    """What one run measured, before the report is built from it."""
+
+    cfg: dict
+    steps: int
+    load_average: tuple[float, ...]
+    peaks: list[dict]  # sgemm runs, before and after
+    probes: dict  # subprocess figures per backend (and "ort:one_expert")
+    safety: SafetyLayer | None
+    outputs: dict  # timed name -> the timed rounds' outputs
+    timed: dict  # timed name -> latency figures
+    best: str | None  # the fastest torch policy (None: torch not timed)
+    fidelity: dict
+
+    @property
+    def peak(self) -> float:
+        return max(p["gflops"] for p in self.peaks)
+
+
 def _run(spec: BenchSpec, names: list[str], policies: dict, progress: Callable[[str], None]) -> dict:
+    return _report(spec, names, policies, _measure(spec, names, policies, progress))
+
+
+def _measure(spec: BenchSpec, names: list[str], policies: dict, progress: Callable[[str], None]) -> _Measured:
+    """Every figure of the run, in the order of the module docstring; ``policies`` gains "torch": the fastest one."""
     cfg, steps, cameras, state_stats, action_stats = _common_model(policies)  # refuse to compare different models
     obs = lambda i: observation(i, cameras, state_stats, spec.seed)
     load_average = os.getloadavg()
-
     progress("sgemm peak")
     peaks = [sgemm_peak(spec.threads, spec.sgemm_size)]
-    probes = {}
-    if spec.probes:
-        for name in names:
-            progress(f"cold start and peak RSS of {name} (subprocess)")
-            env, threads = None, spec.threads
-            if name == "torch":  # cold start and memory hardly depend on the wait policy: the first policy's
-                env, threads = policy_env(spec.torch_policies[0], spec.threads)
-            probes[name] = probe_load(name, spec.paths[name], threads, "all", spec.steps, spec.spinning, env)
-            if name == "torch":
-                probes[name]["torch_policy"] = spec.torch_policies[0]
-        if "ort" in names:
-            probes["ort:one_expert"] = probe_load("ort", spec.paths["ort"], spec.threads, "one", spec.steps, spec.spinning)
-
+    probes = _probes(spec, names, progress) if spec.probes else {}
     safety = safety_layer(cfg) if spec.safety else None
     progress(f"warm-up ({spec.warmup} rounds)")
     for i in range(spec.warmup):
@@ -142,101 +154,132 @@ def _run(spec: BenchSpec, names: list[str], policies: dict, progress: Callable[[
             if safety is not None:  # builds the layer's IK solvers, which a first check would otherwise time
                 timed_safety_check(safety, out.actions, o.state)
     e2e, stage_ms, outputs, rejected = timed_rounds(policies, obs, spec.iters, progress, safety)
-
-    prefix_f, step_f = flops.prefix_flops(cfg), flops.denoise_step_flops(cfg)
-    timed = {}
-    for name in policies:
-        st = {stage: stats.summary(v) for stage, v in stage_ms[name].items() if stage != "total"}
-        timed[name] = {
-            "path": str(spec.paths[name.split(":")[0]]),
-            "e2e_ms": stats.summary(e2e[name]),
-            "stages": st,
-            "_prefix_gflops": prefix_f / (st["prefix"]["p50"] * 1e-3) / 1e9,
-            "_step_gflops": step_f / (st["denoise_per_step"]["p50"] * 1e-3) / 1e9,
-        }
-        if safety is not None:
-            timed[name]["safety_rejected"] = rejected[name]
+    timed = {name: _timed_figures(spec, name, cfg, e2e[name], stage_ms[name], rejected[name] if safety else None) for name in policies}
     best = None
     if "torch" in names:  # the verdict's torch: the lowest end-to-end p50 of this run
         best = min(spec.torch_policies, key=lambda tp: timed[f"torch:{tp}"]["e2e_ms"]["p50"])
-        for key in (e2e, stage_ms, outputs, rejected, timed, policies):
+        for key in (outputs, timed, policies):
             key["torch"] = key[f"torch:{best}"]
-
     progress("fidelity")
-    fidelity_policies = {n: policies[n] for n in names}  # torch: the fastest policy's worker
-    fidelity_outputs = {n: outputs[n] for n in names}
     fidelity_figures = measure_fidelity(
-        fidelity_policies, fidelity_outputs, obs, spec.iters, max(spec.fidelity_samples, spec.iters), action_stats
+        {n: policies[n] for n in names},  # torch: the fastest policy's worker
+        {n: outputs[n] for n in names},
+        obs,
+        spec.iters,
+        max(spec.fidelity_samples, spec.iters),
+        action_stats,
     )
     progress("sgemm peak (again)")
     peaks.append(sgemm_peak(spec.threads, spec.sgemm_size))
-    peak = max(p["gflops"] for p in peaks)
+    return _Measured(cfg, steps, load_average, peaks, probes, safety, outputs, timed, best, fidelity_figures)
 
-    def backend_entry(name: str) -> dict:
-        t = timed[name]
-        entry = {k: v for k, v in t.items() if not k.startswith("_")}
-        entry.update(
-            prefix_gflops=t["_prefix_gflops"],
-            prefix_fraction_of_peak=t["_prefix_gflops"] / peak,
-            denoise_step_gflops=t["_step_gflops"],
-            denoise_step_fraction_of_peak=t["_step_gflops"] / peak,
-        )
-        return entry
 
+def _probes(spec: BenchSpec, names: list[str], progress: Callable[[str], None]) -> dict:
+    """Cold start and peak RSS of each backend, and of the bundle with one expert, each in a subprocess of its own."""
+    probes = {}
+    for name in names:
+        progress(f"cold start and peak RSS of {name} (subprocess)")
+        env, threads = None, spec.threads
+        if name == "torch":  # cold start and memory hardly depend on the wait policy: the first policy's
+            env, threads = policy_env(spec.torch_policies[0], spec.threads)
+        probes[name] = probe_load(name, spec.paths[name], threads, "all", spec.steps, spec.spinning, env)
+        if name == "torch":
+            probes[name]["torch_policy"] = spec.torch_policies[0]
+    if "ort" in names:
+        probes["ort:one_expert"] = probe_load("ort", spec.paths["ort"], spec.threads, "one", spec.steps, spec.spinning)
+    return probes
+
+
+def _timed_figures(spec: BenchSpec, name: str, cfg: dict, e2e: list, stage_ms: dict, rejected) -> dict:
+    """One timed backend's latency figures; the GFLOP/s (keys starting with _) are turned into shares of the peak later."""
+    st = {stage: stats.summary(v) for stage, v in stage_ms.items() if stage != "total"}
+    figures = {
+        "path": str(spec.paths[name.split(":")[0]]),
+        "e2e_ms": stats.summary(e2e),
+        "stages": st,
+        "_prefix_gflops": flops.prefix_flops(cfg) / (st["prefix"]["p50"] * 1e-3) / 1e9,
+        "_step_gflops": flops.denoise_step_flops(cfg) / (st["denoise_per_step"]["p50"] * 1e-3) / 1e9,
+    }
+    if rejected is not None:
+        figures["safety_rejected"] = rejected
+    return figures
+
+
+def _backend_entry(m: _Measured, name: str) -> dict:
+    t = m.timed[name]
+    entry = {k: v for k, v in t.items() if not k.startswith("_")}
+    entry.update(
+        prefix_gflops=t["_prefix_gflops"],
+        prefix_fraction_of_peak=t["_prefix_gflops"] / m.peak,
+        denoise_step_gflops=t["_step_gflops"],
+        denoise_step_fraction_of_peak=t["_step_gflops"] / m.peak,
+    )
+    return entry
+
+
+def _report(spec: BenchSpec, names: list[str], policies: dict, m: _Measured) -> dict:
+    """The report (schema: kinrt_edge/bench/schema.py) from what was measured."""
     backends = {}
     for name in names:
-        backends[name] = backend_entry(name)
+        backends[name] = _backend_entry(m, name)
         if name == "torch":
-            backends[name]["torch_policy"] = best
-        if name in probes:
-            backends[name].update(cold_start_ms=probes[name]["cold_start_ms"], peak_rss_mb=probes[name]["peak_rss_mb"], probe=probes[name])
-
+            backends[name]["torch_policy"] = m.best
+        if name in m.probes:
+            probe = m.probes[name]
+            backends[name].update(cold_start_ms=probe["cold_start_ms"], peak_rss_mb=probe["peak_rss_mb"], probe=probe)
     main = "ort" if "ort" in backends else names[0]
     report = {
         "schema_version": SCHEMA_VERSION,
-        "machine": {**machine_info(), "load_average": list(load_average), "load_average_end": list(os.getloadavg())},
-        "settings": {
-            "threads": spec.threads,
-            "iters": spec.iters,
-            "warmup": spec.warmup,
-            "seed": spec.seed,
-            "fidelity_samples": max(spec.fidelity_samples, spec.iters),
-            "steps": steps,
-            "backends": names,
-            # the policy the reported torch figures ran under (each policy's own: torch_policies)
-            "omp_wait_policy": (policies["torch"].child["omp_wait_policy"] or "default") if best else spec.omp_wait_policy,
-            "ort_spinning": spec.spinning,
-            "safety": SAFETY_START if safety is not None else "not timed",
-            **({"torch": policies["torch"].child["torch"], "torch_threads": policies["torch"].child["torch_threads"]} if best else {}),
-        },
+        "machine": {**machine_info(), "load_average": list(m.load_average), "load_average_end": list(os.getloadavg())},
+        "settings": _settings(spec, names, policies, m),
         "model": {
-            "config": cfg,
-            "flops": {"prefix": prefix_f, "denoise_step": step_f, "counted": "analytic: matrix products only (kinrt_edge/bench/flops.py)"},
+            "config": m.cfg,
+            "flops": {
+                "prefix": flops.prefix_flops(m.cfg),
+                "denoise_step": flops.denoise_step_flops(m.cfg),
+                "counted": "analytic: matrix products only (kinrt_edge/bench/flops.py)",
+            },
         },
-        "sgemm_peak_gflops": peak,
-        "sgemm_runs": peaks,
+        "sgemm_peak_gflops": m.peak,
+        "sgemm_runs": m.peaks,
         "backends": backends,
         "ratios": stats.backend_ratios(backends, list(BACKENDS)),
-        "fidelity": fidelity_figures,
+        "fidelity": m.fidelity,
         "prefix_fraction_of_peak": backends[main]["prefix_fraction_of_peak"],
         "denoise_step_fraction_of_peak": backends[main]["denoise_step_fraction_of_peak"],
-        "per_layer": per_layer(backends, cfg),
+        "per_layer": per_layer(backends, m.cfg),
     }
-    if best is not None:
-        report["torch_policies"] = torch_policy_report(
-            spec, best, policies, outputs, {tp: backend_entry(f"torch:{tp}") for tp in spec.torch_policies}, backends
-        )
-    if "ort" in probes:
-        one, every = probes["ort:one_expert"]["peak_rss_mb"], probes["ort"]["peak_rss_mb"]
+    if m.best is not None:
+        entries = {tp: _backend_entry(m, f"torch:{tp}") for tp in spec.torch_policies}
+        report["torch_policies"] = torch_policy_report(spec, m.best, policies, m.outputs, entries, backends)
+    if "ort" in m.probes:
+        one, every = m.probes["ort:one_expert"]["peak_rss_mb"], m.probes["ort"]["peak_rss_mb"]
         report["rss_mb"] = {
             "one_expert": one,
             "all_experts": every,
             "all_over_one": every / one,
-            "baseline": probes["ort"]["baseline_rss_mb"],
+            "baseline": m.probes["ort"]["baseline_rss_mb"],
         }
     if spec.full_depth:
-        report["extrapolated"] = extrapolate(backends, cfg, *spec.full_depth)
+        report["extrapolated"] = extrapolate(backends, m.cfg, *spec.full_depth)
     return report
+
+
+def _settings(spec: BenchSpec, names: list[str], policies: dict, m: _Measured) -> dict:
+    torch = policies["torch"].child if m.best else None  # the policy the reported torch figures ran under (each its own: torch_policies)
+    return {
+        "threads": spec.threads,
+        "iters": spec.iters,
+        "warmup": spec.warmup,
+        "seed": spec.seed,
+        "fidelity_samples": max(spec.fidelity_samples, spec.iters),
+        "steps": m.steps,
+        "backends": names,
+        "omp_wait_policy": (torch["omp_wait_policy"] or "default") if torch else spec.omp_wait_policy,
+        "ort_spinning": spec.spinning,
+        "safety": SAFETY_START if m.safety is not None else "not timed",
+        **({"torch": torch["torch"], "torch_threads": torch["torch_threads"]} if torch else {}),
+    }
 
 
 def torch_policy_report(spec: BenchSpec, best: str, policies: dict, outputs: dict, entries: dict, backends: dict) -> dict:
