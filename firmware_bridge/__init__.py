@@ -1,18 +1,21 @@
 """firmware_bridge: the DIYRobot's CAN motors, spoken byte for byte and driven fail-safe.
 
-It knows nothing of models: ``motor_table`` (which motor drives which joint, its family and
-model, and the limits), ``bus`` (the driver: safe enable, request/response cycles, limits,
-shutdown), ``watchdog`` (when to stop) and ``motor_protocol`` (the one interface the bus
-speaks to every motor through, and the family-neutral ``Feedback``). Damiao: ``protocol``
-(the DM protocol, pure frame encode/decode), ``damiao`` (its ``MotorProtocol``) and
-``virtual_firmware`` (simulated Damiao motors with fault injection for tests and ``--robot
-virtual``). RobStride, the DIYRobot's arms: ``robstride`` (its 29-bit protocol, pure
-functions), ``robstride_motor`` (its ``MotorProtocol``), ``robstride_at`` (its serial USB-CAN
-"AT" adapter as the python-can interface ``robstride_at``) and ``virtual_robstride``
-(simulated RobStride motors). A table's ``family = "robstride"`` motors are driven by the
-same bus, over any python-can interface. ``virtual_robot`` builds the virtual motors of every
-family a table names (``--robot virtual``), its ``robstride_at`` channels over a ``serial_cable``
-(a pty null-modem link) so the AT bytes are exercised too.
+It knows nothing of models. Family-neutral, at the top: ``motor_table`` (which motor drives
+which joint, its family and model, and the limits), ``bus`` (the driver: safe enable,
+request/response cycles, limits, shutdown), ``watchdog`` (when to stop), ``calibration``,
+``motor_protocol`` (the one interface the bus speaks to every motor through, and the
+family-neutral ``Feedback``) and ``families`` (the registry: a table's ``family`` -> its package).
+
+One package per motor family, each with ``frames`` (its CAN frames, pure functions),
+``protocol`` (its ``MotorProtocol``) and ``virtual`` (its simulated motor): ``damiao`` (the
+base and lift) and ``robstride`` (the arms; also ``at_adapter``, its serial USB-CAN "AT"
+adapter as the python-can interface ``robstride_at``).
+
+``rehearsal``, never imported by the production path: ``server`` (the one virtual-motor server
+every family's virtual motor plugs into: thread, timing, fault injection), ``robot`` (the virtual
+robot of any table, ``--robot virtual``; its ``robstride_at`` channels over a ``serial_cable``, a
+pty null-modem link, so the AT bytes are exercised too) and ``operator`` (a hand that moves the
+virtual joints, for calibration).
 """
 
 import importlib
@@ -34,11 +37,12 @@ _EXPORTS = {
     "MotorProtocol": "motor_protocol",
     "Trip": "watchdog",
     "TripKind": "watchdog",
-    "VirtualFirmware": "virtual_firmware",
-    "RobStrideATBus": "robstride_at",
-    "VirtualRobstride": "virtual_robstride",
-    "VirtualRobot": "virtual_robot",
-    "SerialCable": "serial_cable",
+    "VirtualFirmware": "damiao.virtual",
+    "RobStrideATBus": "robstride.at_adapter",
+    "VirtualRobstride": "robstride.virtual",
+    "VirtualMotorServer": "rehearsal.server",
+    "VirtualRobot": "rehearsal.robot",
+    "SerialCable": "rehearsal.serial_cable",
 }
 __all__ = sorted(_EXPORTS)
 

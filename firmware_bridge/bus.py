@@ -36,9 +36,10 @@ import can
 import numpy as np
 
 from firmware_bridge.errors import BridgeError, MotorSetupError, MotorSilentError, MotorTableError, ProtocolError, SafeStateError
-from firmware_bridge.motor_protocol import DISABLED, Frame, MotorProtocol, SetupStep, Status, StepKind, protocol_for
+from firmware_bridge.families import protocol_for
+from firmware_bridge.motor_protocol import DISABLED, Frame, MotorProtocol, SetupStep, Status, StepKind
 from firmware_bridge.motor_table import MotorTable, check_devices
-from firmware_bridge.robstride_at import serial_port_hint
+from firmware_bridge.robstride.at_adapter import serial_port_hint
 from firmware_bridge.watchdog import Trip, TripKind, Watchdog
 
 log = logging.getLogger("firmware_bridge")
@@ -46,6 +47,7 @@ log = logging.getLogger("firmware_bridge")
 SETUP_TRIES = 3  # rounds of retries for a motor that does not answer at start-up or shutdown
 AT_INTERFACE = "robstride_at"
 SERIAL_INTERFACES = ("slcan", "serial", "seeedstudio", "robotell")  # python-can interfaces on a serial port (a tty)
+PARK_SETTLE_S = 0.5  # parked: each joint within its park tolerance, and too slow to coast past it in this long
 MEASURED_SLACK = 1e-9  # motor rad: float round-off of joint -> motor at the edge of the measured range
 
 
@@ -528,7 +530,10 @@ class MotorBus:
             q = np.where(np.abs(gap) <= speed_step, self._rest, self.setpoints + np.clip(gap, -speed_step, speed_step))
             self._cycle(q, (q - self.setpoints) / self.period_s, self._kp, self._kd, track=True)
             self.setpoints = q
-            if np.array_equal(q, self._rest) and np.all(np.abs(self.positions - self._rest) * self._scale <= tolerance):
+            # Still as well as there: a joint disabled while it moves coasts on (a RobStride arm in reset mode has no brake).
+            near = np.abs(self.positions - self._rest) * self._scale <= tolerance
+            still = np.abs(self.velocities) * self._scale * PARK_SETTLE_S <= tolerance
+            if np.array_equal(q, self._rest) and np.all(near & still):
                 return True
         return False
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from firmware_bridge.bus import MotorBus
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.virtual_robot import VirtualRobot
+from firmware_bridge.rehearsal.robot import VirtualRobot
 
 
 def measure(table: MotorTable, cycles: int) -> np.ndarray:

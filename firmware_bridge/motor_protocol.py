@@ -2,7 +2,7 @@
 
 A family (Damiao, RobStride...) implements ``MotorProtocol`` as pure frame
 builders and decoders: no I/O, no state. The bus never imports a family's
-protocol module; it asks ``protocol_for(motor.family)``. ``Feedback`` is the
+protocol module; it asks the registry, ``families.protocol_for(motor.family)``. ``Feedback`` is the
 family-neutral reply record the bus and the watchdog judge.
 
 Start-up configuration (mapping-range read-back, motor-side timeout and
@@ -12,7 +12,6 @@ bus in rounds across motors so a silent or misconfigured motor is named.
 
 from __future__ import annotations
 
-import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -142,20 +141,3 @@ class MotorProtocol(ABC):
     @abstractmethod
     def setup(self, motor: JointMotor, table: MotorTable) -> Sequence[SetupStep]:
         """Start-up steps: check the mapping ranges, set the motor-side protections and the control mode."""
-
-
-_FAMILIES = {"damiao": "firmware_bridge.damiao", "robstride": "firmware_bridge.robstride_motor"}
-_cache: dict[str, MotorProtocol] = {}
-
-
-def families() -> tuple[str, ...]:
-    return tuple(_FAMILIES)
-
-
-def protocol_for(family: str) -> MotorProtocol:
-    """The family's adapter, imported on first use (a family's module imports this one)."""
-    if family not in _cache:
-        if family not in _FAMILIES:
-            raise KeyError(f"unknown motor family {family!r}; known: {', '.join(_FAMILIES)}")
-        _cache[family] = importlib.import_module(_FAMILIES[family]).PROTOCOL
-    return _cache[family]

@@ -33,12 +33,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from firmware_bridge.damiao.frames import KD_MAX, KP_MAX, POS_VEL_BASE, REGISTER_ID, VEL_BASE, MappingRanges
 from firmware_bridge.errors import MotorTableError
-from firmware_bridge.protocol import KD_MAX, KP_MAX, POS_VEL_BASE, REGISTER_ID, VEL_BASE, MappingRanges
-from firmware_bridge.robstride import HOST_ID as ROBSTRIDE_HOST_ID
-from firmware_bridge.robstride import MAX_MOTOR_ID as ROBSTRIDE_MAX_ID
-from firmware_bridge.robstride import MODEL_RANGES as ROBSTRIDE_MODELS
-from firmware_bridge.robstride import RobstrideRanges
+from firmware_bridge.robstride.frames import HOST_ID as ROBSTRIDE_HOST_ID
+from firmware_bridge.robstride.frames import MAX_MOTOR_ID as ROBSTRIDE_MAX_ID
+from firmware_bridge.robstride.frames import MODEL_RANGES as ROBSTRIDE_MODELS
+from firmware_bridge.robstride.frames import RobstrideRanges
 
 # Factory mapping ranges (PMAX rad, VMAX rad/s, TMAX Nm); the bus reads the
 # registers back at start and refuses a motor whose registers disagree.

@@ -31,7 +31,6 @@ from firmware_bridge.bus import MotorBus
 from firmware_bridge.calibration import FORMAT, MIN_RANGE_RAD, Calibration, calibrate, calibrated_motors
 from firmware_bridge.errors import CalibrationError
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.virtual_operator import VirtualOperator
 from kinrt_edge.core.outputs import check_output, read_toml
 from kinrt_edge.robot.calibration_store import default_calibration_path, robot_table_path
 from kinrt_edge.robot.can_robot import VIRTUAL, start_virtual_robot
@@ -64,6 +63,8 @@ def run_calibration(options: CalibrateOptions, console: Console | None = None) -
     firmware = operator = bus = None
     try:
         if options.robot == VIRTUAL:
+            from firmware_bridge.rehearsal.operator import VirtualOperator  # the rehearsal: `--robot virtual` only
+
             firmware = start_virtual_robot(table)
             operator = VirtualOperator(firmware, table)
             bus = MotorBus(firmware.table, firmware.channel, interface="virtual", period_s=options.period_s, reply_timeout_s=0.25)

@@ -1,6 +1,6 @@
 """The DIYRobot over CAN as the chunk executor's Robot: ``read_state``, ``read_images``, ``send_targets``, ``close``.
 
-    robot = CanRobot.open("can0", control_hz=20)      # or "virtual": the table's virtual motors (firmware_bridge.virtual_robot)
+    robot = CanRobot.open("can0", control_hz=20)      # or "virtual": the table's virtual motors (firmware_bridge.rehearsal.robot)
     q = robot.read_state()                             # (14,) JOINT_NAMES order, newest feedback (held motors not included)
     images = robot.read_images()                       # fresh camera frames only
     robot.send_targets(targets)                        # returns once the targets went out (one control period)
@@ -22,6 +22,7 @@ import threading
 import time
 from collections import Counter, deque
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,12 +30,13 @@ from firmware_bridge.bus import JointState, MotorBus
 from firmware_bridge.calibration import Calibration, apply_calibration
 from firmware_bridge.errors import BridgeError
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.virtual_operator import power_on_positions
-from firmware_bridge.virtual_robot import VirtualRobot
 from kinrt_edge.core.errors import RobotMismatchError
 from kinrt_edge.core.joints import CAMERA_NAMES, JOINT_NAMES
 from kinrt_edge.robot.camera import Camera, CameraRig, open_source
 from kinrt_edge.robot.motor_limits import load_motor_table
+
+if TYPE_CHECKING:
+    from firmware_bridge.rehearsal.robot import VirtualRobot
 
 VIRTUAL = "virtual"
 VIRTUAL_CHANNEL = "kinrt-virtual-robot"
@@ -44,6 +46,10 @@ TRACE_STEPS = 72_000  # an hour at 20 Hz
 
 def start_virtual_robot(table: MotorTable) -> VirtualRobot:
     """The virtual motors of ``table`` (uncalibrated: each at its true rest pose), started on a channel unique to them."""
+    # The one door from the robot path into the rehearsal (`--robot virtual`): imported here, never by the real robot.
+    from firmware_bridge.rehearsal.operator import power_on_positions
+    from firmware_bridge.rehearsal.robot import VirtualRobot
+
     # The virtual motors share this process's CPU and GIL with the policy: give their replies the
     # slack a busy Python process needs; the watchdog rules themselves stay those of the table.
     table = dataclasses.replace(
@@ -53,7 +59,7 @@ def start_virtual_robot(table: MotorTable) -> VirtualRobot:
     )
     channel = f"{VIRTUAL_CHANNEL}-{next(_virtual_robots)}"
     # Every family the table names; robstride_at over a pty cable. A table that needs calibration gets motors whose
-    # true zeros are not its placeholders (firmware_bridge.virtual_operator), so only a calibration reads them right.
+    # true zeros are not its placeholders (firmware_bridge.rehearsal.operator), so only a calibration reads them right.
     positions = power_on_positions(table) if table.calibration_required else None  # None: each at the table's rest
     return VirtualRobot(table, channel, motor_positions=positions).start()
 

@@ -1,6 +1,6 @@
 """The DIYRobot's left arm through the AT framing: MotorBus on ``robstride_at`` -> pty -> virtual RobStride O3s.
 
-Two real pseudo-terminals joined by a byte relay (``firmware_bridge.serial_cable``) stand in for
+Two real pseudo-terminals joined by a byte relay (``firmware_bridge.rehearsal.serial_cable``) stand in for
 the CH340 adapter and its cable: the bridge opens one slave path as the arm's device (as it opens
 /dev/diyrobot/follower-left), and a VirtualRobstride serves the motors on a RobStrideATBus
 opened on the other. Every frame crosses as AT bytes both ways; no mocks.
@@ -14,10 +14,10 @@ from importlib import resources
 
 from firmware_bridge.bus import MotorBus
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.robstride import MotorMode
-from firmware_bridge.robstride_at import RobStrideATBus
-from firmware_bridge.serial_cable import SerialCable
-from firmware_bridge.virtual_robstride import VirtualMotorSpec, VirtualRobstride
+from firmware_bridge.rehearsal.serial_cable import SerialCable
+from firmware_bridge.robstride.at_adapter import RobStrideATBus
+from firmware_bridge.robstride.frames import MotorMode
+from firmware_bridge.robstride.virtual import VirtualMotorSpec, VirtualRobstride
 
 
 def test_left_arm_enables_moves_and_parks_over_at_frames():

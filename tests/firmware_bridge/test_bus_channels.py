@@ -9,7 +9,7 @@ import pytest
 from firmware_bridge.bus import MotorBus
 from firmware_bridge.errors import MotorSetupError, MotorTableError
 from firmware_bridge.motor_table import ChannelSpec, MotorTable
-from firmware_bridge.virtual_robstride import VirtualMotorSpec, VirtualRobstride
+from firmware_bridge.robstride.virtual import VirtualMotorSpec, VirtualRobstride
 
 _names = itertools.count()
 

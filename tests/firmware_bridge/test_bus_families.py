@@ -19,13 +19,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_bridge import protocol as dm
-from firmware_bridge import robstride as rs
 from firmware_bridge.bus import MotorBus
+from firmware_bridge.damiao import frames as dm
+from firmware_bridge.damiao.virtual import VirtualFirmware
 from firmware_bridge.errors import MotorSetupError, MotorSilentError, SafeStateError
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.virtual_firmware import VirtualFirmware
-from firmware_bridge.virtual_robstride import VirtualMotorSpec, VirtualRobstride
+from firmware_bridge.robstride import frames as rs
+from firmware_bridge.robstride.virtual import VirtualMotorSpec, VirtualRobstride
 from firmware_bridge.watchdog import TripKind
 
 BRIDGE = """

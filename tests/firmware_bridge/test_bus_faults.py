@@ -5,6 +5,7 @@ fault is injected between cycle k and k+1, and the trip must be observed by
 cycle k+2, with the damping frames following at once. The frame log checks it
 on the wire too: after the fault no motor receives more than two ordinary
 command frames before it receives damping (kp = 0, kd > 0) and then disable.
+Every test runs for Damiao and for RobStride (the ``family`` fixture).
 """
 
 from __future__ import annotations
@@ -15,9 +16,11 @@ import time
 import numpy as np
 import pytest
 
+from firmware_bridge.damiao.frames import MotorState, Register
+from firmware_bridge.damiao.virtual import Physics
 from firmware_bridge.errors import SafeStateError
-from firmware_bridge.protocol import MotorState, Register, decode_mit, decode_system
-from firmware_bridge.virtual_firmware import Physics
+from firmware_bridge.robstride.frames import FeedbackFault
+from firmware_bridge.robstride.virtual import JointPhysics
 from firmware_bridge.watchdog import TripKind
 
 START = [0.2, 0.0, 0.0, -0.2, 0.1, 0.3, 0.02, -0.2, 0.0, 0.0, 0.2, -0.1, -0.3, 0.02]  # joints 2 and 3 hang
@@ -40,18 +43,12 @@ def run_until_trip(r, inject, targets=None, cycles: int = 60):
 
 def frames_after(r, t_inject):
     """Per joint, the kinds of command frames sent after the fault: 'move', 'damp', 'DISABLE'."""
-    by_id = {m.motor_id: m for m in r.table.motors}
     out = {j: [] for j in r.table.joints}
-    for msg in r.log.frames_now():
-        m = by_id.get(msg.arbitration_id)
-        if m is None or msg.timestamp < t_inject:
-            continue
-        cmd = decode_system(msg.data)
-        if cmd is not None:
-            out[m.joint].append(cmd.name)
-        else:
-            f = decode_mit(msg.data, m.ranges)
-            out[m.joint].append("damp" if f.kp == 0.0 and f.kd > 0.0 else "move")
+    for s, _ in r.log.sent(since=t_inject):
+        if s.kind == "MIT":
+            out[s.joint].append("damp" if s.command.kp == 0.0 and s.command.kd > 0.0 else "move")
+        elif s.kind != "OTHER":
+            out[s.joint].append(s.kind)
     return out
 
 
@@ -70,17 +67,21 @@ def assert_safe_within_two_periods(r, trip, k, t_inject, kind, joint=None):
             assert kinds[-1] == "DISABLE"  # and the motors that can still hear are disabled at the end
 
 
-@pytest.mark.parametrize(
-    "fault", [MotorState.ROTOR_OVERHEAT, MotorState.MOS_OVERHEAT, MotorState.OVERCURRENT, MotorState.COMMUNICATION_LOST]
-)
-def test_fault_nibble(rig, fault):
+FAULTS = [
+    ("damiao", f) for f in (MotorState.ROTOR_OVERHEAT, MotorState.MOS_OVERHEAT, MotorState.OVERCURRENT, MotorState.COMMUNICATION_LOST)
+]
+FAULTS += [("robstride", f) for f in FeedbackFault]  # every feedback fault bit
+
+
+@pytest.mark.parametrize(("family", "fault"), FAULTS, indirect=["family"], ids=lambda x: getattr(x, "name", x))
+def test_fault_bit(rig, fault):
     with rig(positions=START) as r:
         trip, k, t0 = run_until_trip(r, lambda r: r.firmware.inject_fault("left_joint4", fault))
         assert_safe_within_two_periods(r, trip, k, t0, TripKind.MOTOR_FAULT, "left_joint4")
         assert fault.name in str(trip) and "left_joint4 (id 0x04" in str(trip)
-        states = r.firmware.states()
-        assert states["left_joint4"] is fault
-        assert all(s is MotorState.DISABLED for j, s in states.items() if j != "left_joint4")
+        statuses = r.firmware.statuses()
+        assert statuses["left_joint4"].faults == {fault.name} and not statuses["left_joint4"].enabled
+        assert all(not s.enabled and not s.is_fault for j, s in statuses.items() if j != "left_joint4")
         assert r.bus.report.done
 
 
@@ -134,7 +135,7 @@ def test_stuck_joint_trips_on_tracking_error(rig):
         r.bus.open()
         r.bus.enable()
         r.firmware.stick("right_joint2")
-        stuck_at = r.firmware.positions()["right_joint2"]
+        stuck_at = r.positions()["right_joint2"]
         sent = []
         with pytest.raises(SafeStateError) as err:
             for _ in range(200):
@@ -147,10 +148,14 @@ def test_stuck_joint_trips_on_tracking_error(rig):
         assert "stuck or overloaded" in trip.detail
 
 
-def test_overheating_under_load_trips(rig):
-    hot = Physics(inertia=0.03, viscous=0.1, coulomb=0.1, gravity=2.0, rated_torque=0.5, thermal_s=2.0)
+def test_overheating_under_load_trips(rig, family):
+    if family.name == "damiao":
+        hot = Physics(inertia=0.03, viscous=0.1, coulomb=0.1, gravity=2.0, rated_torque=0.5, thermal_s=2.0)
+    else:  # no gravity in the RobStride model: the joint is held against its limit-free spring only
+        hot = JointPhysics(inertia=0.03, damping=0.1, rated_torque=0.5, thermal_s=2.0, fault_temperature_c=40.0)
     with rig(positions=START, physics={"left_joint2": hot}) as r:
-        r.firmware.motor("left_joint2").registers[Register.OT_VALUE] = 40.0
+        if family.name == "damiao":
+            r.firmware.motor("left_joint2").registers[Register.OT_VALUE] = 40.0
         target = np.array(START)
         target[1] = 1.2  # hold the upper arm out against gravity: the motor heats up
         r.bus.open()
@@ -161,7 +166,7 @@ def test_overheating_under_load_trips(rig):
         trip = err.value.trip
         assert trip.kind is TripKind.MOTOR_FAULT and trip.joint == "left_joint2"
         assert r.bus.temperatures[1] > 30
-        assert "ROTOR_OVERHEAT" in trip.detail or "MOS_OVERHEAT" in trip.detail
+        assert any(name in trip.detail for name in ("ROTOR_OVERHEAT", "MOS_OVERHEAT", "OVER_TEMPERATURE"))
 
 
 def test_bus_off(rig):
@@ -185,8 +190,12 @@ def test_interface_down_leaves_the_motors_to_their_timeout(rig, table_with):
         trip, k, t0 = run_until_trip(r, lambda r: r.bus.can_buses[r.channel].shutdown())  # like ENETDOWN
         assert_safe_within_two_periods(r, trip, k, t0, TripKind.CAN_ERROR)
         assert "closed bus" in trip.detail and not r.bus.report.done
-        time.sleep(1.0)  # the motors hear nothing: their own TIMEOUT (250 ms) disables them
-        assert set(r.firmware.states().values()) == {MotorState.COMMUNICATION_LOST}
+        time.sleep(1.0)  # the motors hear nothing: their own timeout (250 ms) disables them
+        statuses = r.firmware.statuses().values()
+        assert not any(s.enabled for s in statuses)
+        # Damiao latches COMMUNICATION_LOST; a RobStride motor drops to reset mode with no fault bit
+        expected = {"damiao": {frozenset({"COMMUNICATION_LOST"})}, "robstride": {frozenset()}}[r.family.name]
+        assert {s.faults for s in statuses} == expected
 
 
 def test_late_loop_trips_on_feedback_age(rig, table_with):

@@ -3,7 +3,8 @@
 One bridge runs every hypothesis example in turn; a third bus logs every frame
 on the channel, and each MIT frame is decoded and checked against the motor
 table: position inside the soft limits, step from the previous frame to the
-same motor within max_velocity * period, velocity, gains and torque in bounds.
+same motor within max_velocity * period, velocity, gains and torque in bounds;
+for Damiao and for RobStride (the ``family`` fixture).
 """
 
 from __future__ import annotations
@@ -13,8 +14,6 @@ import math
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from firmware_bridge.protocol import KD_MAX, KP_MAX, decode_mit, decode_system, step
 
 N = 14
 wild = st.one_of(
@@ -47,24 +46,21 @@ def test_no_out_of_limit_frame_ever_leaves_the_bridge(rig):
         drive()
         r.bus.close()  # parking frames are checked too
         assert r.bus.trip is None and r.bus.report.parked
-        frames = r.log.frames_now()
+        frames = r.log.mit_frames()
 
-    by_id = {m.motor_id: m for m in r.table.motors}
+    step = r.family.quantum
     period = r.bus.period_s
     last: dict[str, float] = {}
     checked = 0
-    for msg in frames:
-        m = by_id.get(msg.arbitration_id)
-        if m is None or decode_system(msg.data) is not None:
-            continue
-        f = decode_mit(msg.data, m.ranges)
-        q_eps = step(-m.ranges.pmax, m.ranges.pmax, 16) / m.scale
-        v_eps = step(-m.ranges.vmax, m.ranges.vmax, 12) / m.scale
+    for joint, f in frames:
+        m = r.table.motor(joint)
+        q_eps = step(m, "q") / m.scale
+        v_eps = step(m, "v") / m.scale
         q = m.to_joint(f.position)
         assert m.lower - q_eps <= q <= m.upper + q_eps, f"{m.joint} position {q} outside [{m.lower}, {m.upper}]"
         assert abs(m.velocity_to_joint(f.velocity)) <= m.max_velocity + v_eps, f"{m.joint} velocity {f.velocity}"
-        assert f.kp <= m.kp + step(0, KP_MAX, 12) and f.kd <= max(m.kd, r.table.bridge.damping_kd) + step(0, KD_MAX, 12)
-        assert abs(f.torque) <= step(-m.ranges.tmax, m.ranges.tmax, 12)
+        assert f.kp <= m.kp + step(m, "kp") and f.kd <= max(m.kd, r.table.bridge.damping_kd) + step(m, "kd")
+        assert abs(f.torque) <= step(m, "t")
         if m.joint in last:
             jump = abs(q - last[m.joint])
             assert jump <= m.max_velocity * period + 2 * q_eps, f"{m.joint} setpoint jumped {jump} in one frame"

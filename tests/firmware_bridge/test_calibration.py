@@ -14,8 +14,8 @@ from firmware_bridge.bus import MotorBus
 from firmware_bridge.calibration import Calibration, apply_calibration, calibrate, check_matches
 from firmware_bridge.errors import CalibrationError, MotorSetupError, MotorTableError
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.robstride import MotorMode
-from firmware_bridge.virtual_robstride import VirtualMotorSpec, VirtualRobstride
+from firmware_bridge.robstride.frames import MotorMode
+from firmware_bridge.robstride.virtual import VirtualMotorSpec, VirtualRobstride
 
 TABLE = MotorTable.load(resources.files("firmware_bridge").joinpath("diyrobot.toml"))
 _channels = itertools.count()
@@ -204,8 +204,8 @@ def test_a_dry_run_of_an_uncalibrated_table_reports_joints_outside_limits_instea
 
 
 def test_a_hand_moves_a_disabled_virtual_motor_never_an_enabled_one():
-    from firmware_bridge.robstride import HOST_ID, encode_enable
-    from firmware_bridge.virtual_robstride import VirtualRobstrideMotor
+    from firmware_bridge.robstride.frames import HOST_ID, encode_enable
+    from firmware_bridge.robstride.virtual import VirtualRobstrideMotor
 
     motor = VirtualRobstrideMotor(VirtualMotorSpec(3, "left_joint3", position=0.5), HOST_ID, time.monotonic(), 1000.0)
     assert motor.back_drive(1.2, time.monotonic()) and motor.position == pytest.approx(1.2)

@@ -18,8 +18,8 @@ import pytest
 from firmware_bridge.bus import MotorBus
 from firmware_bridge.errors import MotorSetupError, MotorTableError
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.robstride_at import RobStrideATBus
-from firmware_bridge.serial_cable import SerialCable
+from firmware_bridge.rehearsal.serial_cable import SerialCable
+from firmware_bridge.robstride.at_adapter import RobStrideATBus
 
 _names = itertools.count()
 # The shipped table with the right arm's ids 11..17 renumbered 1..7, as on a robot whose arms were set up alike.

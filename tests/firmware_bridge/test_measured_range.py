@@ -16,7 +16,7 @@ import pytest
 from firmware_bridge.bus import MotorBus
 from firmware_bridge.calibration import apply_calibration, calibrate
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.virtual_robstride import VirtualMotorSpec, VirtualRobstride
+from firmware_bridge.robstride.virtual import VirtualMotorSpec, VirtualRobstride
 
 TABLE = MotorTable.load(resources.files("firmware_bridge").joinpath("diyrobot.toml"))
 _channels = itertools.count()

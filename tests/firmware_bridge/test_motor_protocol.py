@@ -8,15 +8,16 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from firmware_bridge import protocol as dm
-from firmware_bridge import robstride as rs
-from firmware_bridge.damiao import PROTOCOL as DAMIAO
-from firmware_bridge.damiao import status_of
+from firmware_bridge.damiao import frames as dm
+from firmware_bridge.damiao.protocol import PROTOCOL as DAMIAO
+from firmware_bridge.damiao.protocol import status_of
 from firmware_bridge.errors import ProtocolError
-from firmware_bridge.motor_protocol import MotorProtocol, StepKind, families, protocol_for
+from firmware_bridge.families import families, protocol_for
+from firmware_bridge.motor_protocol import MotorProtocol, StepKind
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.robstride_motor import PROTOCOL as ROBSTRIDE
-from firmware_bridge.robstride_motor import status_of as rs_status_of
+from firmware_bridge.robstride import frames as rs
+from firmware_bridge.robstride.protocol import PROTOCOL as ROBSTRIDE
+from firmware_bridge.robstride.protocol import status_of as rs_status_of
 
 TABLE = MotorTable.default()
 MOTORS = TABLE.motors

@@ -132,7 +132,7 @@ limit_torque = 8.0
 
 def test_family_defaults_to_damiao_and_robstride_motors_take_their_models_and_limits():
     assert {m.family for m in MotorTable.default().motors} == {"damiao"}
-    from firmware_bridge.robstride import HOST_ID, MODEL_RANGES
+    from firmware_bridge.robstride.frames import HOST_ID, MODEL_RANGES
 
     (m,) = MotorTable.from_toml(ROBSTRIDE_MOTOR).motors
     assert m.family == "robstride" and m.ranges == MODEL_RANGES["O3"] and m.master_id == HOST_ID

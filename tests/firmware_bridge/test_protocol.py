@@ -6,8 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_bridge.errors import ProtocolError
-from firmware_bridge.protocol import (
+from firmware_bridge.damiao.frames import (
     KD_MAX,
     KP_MAX,
     MappingRanges,
@@ -29,6 +28,7 @@ from firmware_bridge.protocol import (
     encode_system,
     step,
 )
+from firmware_bridge.errors import ProtocolError
 
 DM4310 = MappingRanges(12.5, 30.0, 10.0)
 DM4340 = MappingRanges(12.5, 10.0, 28.0)

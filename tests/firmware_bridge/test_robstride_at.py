@@ -20,7 +20,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_bridge.robstride_at import (
+from firmware_bridge.robstride.at_adapter import (
     MAX_EXTENDED_ID,
     ATFrame,
     ATFrameParser,
@@ -173,11 +173,11 @@ def test_garbage_before_between_and_after_frames_is_skipped(garbage):
 
 def test_unknown_flag_bits_are_counted_not_delivered_and_logged_once(caplog):
     odd = bytes.fromhex("41 54 00 00 00 0e 01 00 0d 0a")  # flags 0b110: a layout nobody has confirmed
-    with adapter_and_bus() as (adapter, bus), caplog.at_level("WARNING", logger="firmware_bridge.robstride_at"):
+    with adapter_and_bus() as (adapter, bus), caplog.at_level("WARNING", logger="firmware_bridge.robstride.at_adapter"):
         adapter.write(odd + FEEDBACK_BYTES + odd + SHORT_BYTES)
         assert frames_of(receive(bus, 2)) == GOOD
         assert bus.parser.unsupported_frames == 2
-    warnings = [r.getMessage() for r in caplog.records if r.name == "firmware_bridge.robstride_at"]
+    warnings = [r.getMessage() for r in caplog.records if r.name == "firmware_bridge.robstride.at_adapter"]
     assert len(warnings) == 1 and "0b110" in warnings[0] and "0x0000000E" in warnings[0]
 
 
@@ -417,7 +417,7 @@ def test_send_and_recv_after_shutdown_raise():
 
 
 def test_can_bus_finds_the_interface_through_its_entry_point():
-    assert can.interfaces.BACKENDS["robstride_at"] == ("firmware_bridge.robstride_at", "RobStrideATBus")
+    assert can.interfaces.BACKENDS["robstride_at"] == ("firmware_bridge.robstride.at_adapter", "RobStrideATBus")
     adapter = Adapter()
     try:
         with can.Bus(interface="robstride_at", channel=adapter.path, bitrate=1_000_000, drain_quiet_s=0.01) as bus:

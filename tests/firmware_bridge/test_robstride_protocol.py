@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_bridge.errors import ProtocolError
-from firmware_bridge.robstride import (
+from firmware_bridge.robstride.frames import (
     HOST_ID,
     MODEL_RANGES,
     PARAMETERS,

@@ -1,4 +1,4 @@
-"""The pty null-modem cable (firmware_bridge.serial_cable): bytes cross unchanged both ways, it never blocks, it unplugs."""
+"""The pty null-modem cable (firmware_bridge.rehearsal.serial_cable): bytes cross unchanged both ways, it never blocks, it unplugs."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import time
 import pytest
 import serial
 
-from firmware_bridge.serial_cable import SerialCable
+from firmware_bridge.rehearsal.serial_cable import SerialCable
 
 
 def read_exactly(port: serial.Serial, n: int, timeout_s: float = 2.0) -> bytes:

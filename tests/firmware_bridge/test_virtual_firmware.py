@@ -8,8 +8,7 @@ import time
 import can
 import pytest
 
-from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.protocol import (
+from firmware_bridge.damiao.frames import (
     CAN_ERR_BUSOFF,
     TIMEOUT_UNIT_S,
     ControlMode,
@@ -25,7 +24,8 @@ from firmware_bridge.protocol import (
     encode_register,
     encode_system,
 )
-from firmware_bridge.virtual_firmware import Physics, VirtualFirmware
+from firmware_bridge.damiao.virtual import Physics, VirtualFirmware
+from firmware_bridge.motor_table import MotorTable
 
 _channels = itertools.count()
 TABLE = MotorTable.default()

@@ -1,4 +1,4 @@
-"""The virtual DIYRobot (firmware_bridge.virtual_robot): its RobStride arms over real AT bytes through pty cables,
+"""The virtual DIYRobot (firmware_bridge.rehearsal.robot): its RobStride arms over real AT bytes through pty cables,
 its Damiao base and lift (diyrobot.toml's chassis block) held still on a virtual bus, in one MotorBus.
 """
 
@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 
 from firmware_bridge.bus import MotorBus
+from firmware_bridge.damiao.frames import MotorState
 from firmware_bridge.errors import MotorTableError, SafeStateError
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.protocol import MotorState
-from firmware_bridge.robstride import MotorMode
-from firmware_bridge.robstride_at import RobStrideATBus
-from firmware_bridge.virtual_robot import VirtualRobot
+from firmware_bridge.rehearsal.robot import VirtualRobot
+from firmware_bridge.robstride.at_adapter import RobStrideATBus
+from firmware_bridge.robstride.frames import MotorMode
 from firmware_bridge.watchdog import TripKind
 
 HELD = ("base_left_wheel", "base_back_wheel", "base_right_wheel", "lift")
@@ -79,27 +79,27 @@ def test_arms_move_over_at_bytes_while_the_base_and_lift_are_held_still(robot):
     bus.open()
     assert all(isinstance(bus.can_buses[ch], RobStrideATBus) for ch in ("left", "right"))
     q0 = bus.enable().positions
-    lift0 = virtual.damiao.positions()["lift"]
+    lift0 = virtual.positions()["lift"]
     target = q0.copy()
     target[3], target[10] = 0.2, -0.2  # left_joint4, right_joint4
     target[14:] = 1.0  # targets for held motors are ignored, whatever they say
     for k in range(1, 21):
         result = bus.command(q0 + (target - q0) * min(1.0, k / 8))
-        assert abs(virtual.damiao.positions()["lift"] - lift0) < 1e-3
+        assert abs(virtual.positions()["lift"] - lift0) < 1e-3
     assert result.state.positions[3] == pytest.approx(0.2, abs=0.05) and result.state.positions[10] == pytest.approx(-0.2, abs=0.05)
     np.testing.assert_array_equal(result.sent[14:], q0[14:])  # the pose measured at enable
     assert dict(result.limited)["lift"] == "held motor: target ignored"
     for wheel in WHEELS:  # the MIT velocity-damping hold: no spring, zero speed, damping
-        cmd = virtual.damiao.motor(wheel).cmd
+        cmd = virtual.motor(wheel).cmd
         assert cmd.kp == 0.0 and abs(cmd.velocity) < 0.02 and cmd.kd == pytest.approx(3.0, abs=0.01)
-    lift = virtual.damiao.motor("lift").cmd
+    lift = virtual.motor("lift").cmd
     assert lift.kp == pytest.approx(20.0, abs=0.2) and lift.kd == pytest.approx(0.5, abs=0.01) and abs(lift.velocity) < 0.02
     for ch in ("left", "right"):  # every command and reply crossed the pty as 17-byte AT frames
         host_to_motors, motors_to_host = virtual.cables[ch].bytes_carried
         assert host_to_motors >= 17 * 7 * 20 and motors_to_host >= 17 * 7 * 20
         assert bus.can_buses[ch].parser.frames >= 7 * 20 and bus.can_buses[ch].parser.skipped_bytes == 0
     bus.close()
-    assert bus.report.parked and bus.report.done and abs(virtual.damiao.positions()["lift"] - lift0) < 1e-3
+    assert bus.report.parked and bus.report.done and abs(virtual.positions()["lift"] - lift0) < 1e-3
     assert set(virtual.states().values()) == {MotorState.DISABLED} and set(virtual.modes().values()) == {MotorMode.RESET}
 
 

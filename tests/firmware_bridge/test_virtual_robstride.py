@@ -8,7 +8,7 @@ import time
 import can
 import pytest
 
-from firmware_bridge.robstride import (
+from firmware_bridge.robstride.frames import (
     RS02_RANGES,
     CommType,
     FaultWord,
@@ -33,7 +33,7 @@ from firmware_bridge.robstride import (
     split_id,
     step,
 )
-from firmware_bridge.virtual_robstride import FAULT_WORD_FOR, JointPhysics, VirtualMotorSpec, VirtualRobstride
+from firmware_bridge.robstride.virtual import FAULT_WORD_FOR, JointPhysics, VirtualMotorSpec, VirtualRobstride
 
 _channels = itertools.count()
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_pitch", "wrist_flex", "wrist_roll", "gripper")

@@ -11,7 +11,7 @@ import re
 import pytest
 from typer.testing import CliRunner
 
-from firmware_bridge.protocol import MotorState
+from firmware_bridge.damiao.frames import MotorState
 from kinrt_edge.cli import app
 from kinrt_edge.robot import can_robot
 

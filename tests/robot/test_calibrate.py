@@ -14,7 +14,7 @@ from firmware_bridge.bus import MotorBus
 from firmware_bridge.calibration import Calibration
 from firmware_bridge.errors import CalibrationError
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.virtual_operator import true_zero_error
+from firmware_bridge.rehearsal.operator import true_zero_error
 from kinrt_edge.cli import app
 from kinrt_edge.robot import CanRobot
 from kinrt_edge.robot.calibrate import CalibrateOptions, record_rest, run_calibration
@@ -99,7 +99,7 @@ def test_a_dry_run_without_calibration_enables_nothing_and_says_so(tiny_bundle, 
 def test_a_robot_moved_during_the_rest_step_is_refused():
     robot = start_virtual_robot(TABLE)
     bus = MotorBus(robot.table, robot.channel, interface="virtual", period_s=0.02, reply_timeout_s=0.25)
-    arm = next(a for a in robot.robstride.values() if "left_joint2" in a.motors)
+    arm = robot  # the virtual robot moves a disabled joint by hand
     stop = threading.Event()
 
     def nudge():  # a hand still on the shoulder: 3 degrees over the rest step

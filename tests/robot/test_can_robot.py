@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from firmware_bridge.damiao.frames import MotorState
 from firmware_bridge.errors import BridgeError, SafeStateError
-from firmware_bridge.protocol import MotorState
 from kinrt_edge.core.errors import RobotMismatchError
 from kinrt_edge.core.joints import CAMERA_NAMES, JOINT_NAMES
 from kinrt_edge.robot import CanRobot

@@ -10,8 +10,8 @@ from importlib import resources
 import pytest
 from typer.testing import CliRunner
 
+from firmware_bridge.damiao.virtual import VirtualDamiaoMotor as VirtualMotor
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.virtual_firmware import VirtualMotor
 from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.robot.control_rate import resolve_control_hz

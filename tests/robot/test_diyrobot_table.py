@@ -12,8 +12,8 @@ import pytest
 from typer.testing import CliRunner
 
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.robstride import MotorMode
-from firmware_bridge.virtual_operator import true_zero_error
+from firmware_bridge.rehearsal.operator import true_zero_error
+from firmware_bridge.robstride.frames import MotorMode
 from kinrt_edge.cli import app
 from kinrt_edge.core.joints import CAMERA_NAMES, JOINT_NAMES
 from kinrt_edge.robot import CanRobot
@@ -67,7 +67,7 @@ def test_virtual_robstride_robot_moves_parks_and_disables(diyrobot_calibration):
         robot.close()
     summary = robot.summary()
     assert summary["shutdown"]["parked"] and summary["shutdown"]["done"] and summary["trip"] is None
-    # Each arm keeps its robstride_at interface, on a pty cable to its virtual motors (firmware_bridge.virtual_robot).
+    # Each arm keeps its robstride_at interface, on a pty cable to its virtual motors (firmware_bridge.rehearsal.robot).
     assert set(summary["channels"]) == {"left", "right"} and {c["interface"] for c in summary["channels"].values()} == {"robstride_at"}
     assert set(robot.firmware.modes().values()) == {MotorMode.RESET}  # every motor ends disabled
 

@@ -15,7 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.virtual_operator import true_zero_error
+from firmware_bridge.rehearsal.operator import true_zero_error
 from kinrt_edge.cli import app
 from kinrt_edge.core.joints import ARM_INDICES, CAMERA_NAMES, JOINT_NAMES
 from kinrt_edge.robot import can_robot

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from firmware_bridge.damiao.frames import MotorState
 from firmware_bridge.errors import SafeStateError
 from firmware_bridge.motor_table import MotorTable
-from firmware_bridge.protocol import MotorState
-from firmware_bridge.robstride import MotorMode
-from firmware_bridge.robstride_at import RobStrideATBus
+from firmware_bridge.robstride.at_adapter import RobStrideATBus
+from firmware_bridge.robstride.frames import MotorMode
 from kinrt_edge.cli import app
 from kinrt_edge.core.errors import RobotMismatchError
 from kinrt_edge.core.joints import JOINT_NAMES
@@ -64,12 +64,12 @@ def test_held_base_and_lift_stay_still_while_the_policy_drives_its_14_joints():
         assert robot.bus.joints[14:] == HELD and robot.bus.joints[:14] == JOINT_NAMES
         q0 = robot.read_state()
         assert q0.shape == (14,)  # the policy's state never includes the held motors
-        lift0 = robot.firmware.damiao.positions()["lift"]
+        lift0 = robot.firmware.positions()["lift"]
         target = q0.copy()
         target[3] = 0.2  # left_joint4
         for k in range(1, 16):
             robot.send_targets(q0 + (target - q0) * min(1.0, k / 6))
-            assert abs(robot.firmware.damiao.positions()["lift"] - lift0) < 1e-3
+            assert abs(robot.firmware.positions()["lift"] - lift0) < 1e-3
         assert robot.read_state()[3] == pytest.approx(0.2, abs=0.05)
         for wheel in HELD[:3]:
             cmd = robot.firmware.motor(wheel).cmd

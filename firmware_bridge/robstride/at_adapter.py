@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import can
 import serial
 
-log = logging.getLogger("firmware_bridge.robstride_at")
+log = logging.getLogger("firmware_bridge.robstride.at_adapter")
 
 START = b"AT"
 END = b"\r\n"

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from firmware_bridge.errors import BridgeError
 from firmware_bridge.motor_table import JointMotor, MotorTable
-from firmware_bridge.virtual_robot import VirtualRobot
+from firmware_bridge.rehearsal.robot import VirtualRobot
 
 # (fraction of the sweep, where the joint is): rest, to lower, dwell, to upper, dwell, back to rest.
 _SWEEP = ((0.0, "rest"), (0.15, "lower"), (0.35, "lower"), (0.65, "upper"), (0.85, "upper"), (1.0, "rest"))
@@ -51,8 +51,7 @@ class VirtualOperator:
         f = min(max(fraction, 0.0), 1.0)
         for m in self.motors:
             q = _along(m, f)
-            arm = next(a for a in self.robot.robstride.values() if m.joint in a.motors)
-            if not arm.back_drive(m.joint, true_motor_position(m, q, self.table)):
+            if not self.robot.back_drive(m.joint, true_motor_position(m, q, self.table)):
                 raise BridgeError(f"{m.joint} is enabled: a hand cannot move it")
 
 

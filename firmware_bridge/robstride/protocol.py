@@ -1,4 +1,4 @@
-"""RobStride motors behind ``MotorProtocol``: ``robstride.py``'s 29-bit frames, host id 0xFD.
+"""RobStride motors behind ``MotorProtocol``: the 29-bit frames of ``robstride.frames``, host id 0xFD.
 
 Start-up sets, then reads back, each motor's run_mode = 0 (motion/MIT mode, the only
 mode whose command the bus sends), its canTimeout (the motor drops to reset mode when
@@ -18,10 +18,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from firmware_bridge import robstride as rs
 from firmware_bridge.errors import ProtocolError
 from firmware_bridge.motor_protocol import Feedback, Frame, MotorProtocol, SetupStep, Status, StepKind
 from firmware_bridge.motor_table import JointMotor, MotorTable
+from firmware_bridge.robstride import frames as rs
 
 FLOAT32_REL_TOL = 1e-6  # a float read back from the motor went through float32
 

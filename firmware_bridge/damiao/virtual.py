@@ -1,6 +1,6 @@
-"""A virtual DIYRobot: simulated Damiao motors answering on python-can buses, with fault injection.
+"""Simulated Damiao motors, for tests and the virtual robot: each plugs into the one virtual-motor server.
 
-Each motor of a motor table becomes a ``VirtualMotor`` that answers every frame
+Each motor of a motor table becomes a ``VirtualDamiaoMotor`` that answers every frame
 the way a Damiao motor does: a feedback frame on its master id after each MIT /
 POS_VEL / VEL command and each system command, register replies on the master
 id for 0x7FF reads and writes (PMAX/VMAX/TMAX in RID 21-23, TIMEOUT in RID 9),
@@ -13,30 +13,21 @@ Physics is integrated lazily: when a frame reaches a motor, its state is
 stepped from its last update to now in fixed ``1/rate_hz`` steps (the TIMEOUT
 expiry lands on its exact step), so no thread spins between frames.
 
-``VirtualFirmware`` serves one ``can.Bus(interface="virtual", channel=...)`` per
-channel in a thread; faults are injected with its methods (``drop_replies``,
-``delay_replies``, ``silence``, ``inject_fault``, ``stick``, ``bus_off``,
-``jam``).
+``VirtualFirmware`` is a ``VirtualMotorServer`` (``firmware_bridge.rehearsal.server``: the
+thread, the timing and the fault-injection API every family shares) for the Damiao motors
+of a table, each on its channel's ``can.Bus(interface="virtual", channel=...)``; its own
+addition is ``states()``, the motors' state nibbles.
 """
 
 from __future__ import annotations
 
-import heapq
-import itertools
 import math
-import random
 import struct
-import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-import can
-
-from firmware_bridge.errors import ProtocolError
-from firmware_bridge.motor_table import JointMotor, MotorTable
-from firmware_bridge.protocol import (
-    CAN_ERR_BUSOFF,
+from firmware_bridge.damiao.frames import (
     POS_VEL_BASE,
     REGISTER_ID,
     TIMEOUT_UNIT_S,
@@ -55,9 +46,13 @@ from firmware_bridge.protocol import (
     encode_feedback,
     encode_register_reply,
 )
+from firmware_bridge.damiao.protocol import status_of
+from firmware_bridge.frame import Frame
+from firmware_bridge.motor_protocol import Status
+from firmware_bridge.motor_table import JointMotor, MotorTable
+from firmware_bridge.rehearsal.server import RX_QUEUE_FRAMES, VirtualMotor, VirtualMotorServer
 
 AMBIENT_C = 25.0
-RX_QUEUE_FRAMES = 64  # the motor side's receive buffer; a jammed firmware fills it and host sends fail
 
 
 @dataclass(frozen=True)
@@ -83,10 +78,14 @@ def physics_for(motor: JointMotor) -> Physics:
     return Physics(inertia=0.005, viscous=0.03, coulomb=0.05, rated_torque=rated)
 
 
-class VirtualMotor:
+class VirtualDamiaoMotor(VirtualMotor):
     """One Damiao motor's firmware: registers, state, fault latch, watchdog, dynamics."""
 
+    extended_ids = False
+
     def __init__(self, spec: JointMotor, position: float, physics: Physics, now: float, rate_hz: float):
+        """``position``: where the joint is at power-on, in joint units."""
+        super().__init__(spec.joint, spec.motor_id)
         self.spec, self.physics, self.dt = spec, physics, 1.0 / rate_hz
         self.registers: dict[int, int | float] = {
             Register.OT_VALUE: 80.0,
@@ -108,9 +107,6 @@ class VirtualMotor:
         self.target: tuple[float, float] | None = None  # POS_VEL target and velocity limit, or VEL velocity
         self.reference = self.p  # POS_VEL's moving setpoint
         self.clock = self.last_command = now
-        # Fault injection
-        self.drop = self.delay = self.delay_s = 0.0
-        self.silent = self.stuck = False
         lo, hi = sorted((spec.to_motor(spec.lower), spec.to_motor(spec.upper)))
         self.stops = (lo - physics.hard_stop_margin, hi + physics.hard_stop_margin)
 
@@ -129,14 +125,38 @@ class VirtualMotor:
     def joint_position(self) -> float:
         return self.spec.to_joint(self.p)
 
+    @property
+    def position(self) -> float:
+        """Joint units (the table's mapping of the shaft angle)."""
+        return self.joint_position
+
+    @property
+    def status(self) -> Status:
+        return status_of(self.state)
+
+    def inject_fault(self, fault: MotorState) -> None:
+        if not MotorState(fault).is_fault:
+            raise ValueError(f"{fault!r} is not a fault nibble (0x8 and above)")
+        self.latch(MotorState(fault))
+
     def latch(self, fault: MotorState) -> None:
         """A fault disables the motor and stays until a clear-error command."""
         self.fault, self.enabled = fault, False
 
     # --- frames -------------------------------------------------------------------------------------------
 
-    def handle(self, arbitration_id: int, data: bytes, now: float) -> bytes | None:
-        """Apply one frame addressed to this motor; return the reply payload for the master id."""
+    def addressed(self, arbitration_id: int, data: bytes) -> bool:
+        mid = self.spec.motor_id
+        if arbitration_id == REGISTER_ID:  # the register frame names its motor in its first two bytes
+            return int.from_bytes(data[:2].ljust(2, b"\0"), "little") == mid
+        return arbitration_id in (mid, POS_VEL_BASE + mid, VEL_BASE + mid)
+
+    def handle(self, arbitration_id: int, data: bytes, now: float) -> list[Frame]:
+        """Apply one frame addressed to this motor; its reply goes out on the master id."""
+        payload = self._apply(arbitration_id, data, now)
+        return [] if payload is None else [Frame(self.spec.master_id, payload)]
+
+    def _apply(self, arbitration_id: int, data: bytes, now: float) -> bytes | None:
         self.advance(now)
         s = self.spec
         if arbitration_id == REGISTER_ID:
@@ -235,8 +255,13 @@ class VirtualMotor:
             self.latch(MotorState.MOS_OVERHEAT)
 
 
-class VirtualFirmware:
-    """All motors of a table, each answering on its channel's virtual bus from a serving thread."""
+def virtual_motor(m: JointMotor, position: float, now: float, rate_hz: float = 1000.0) -> VirtualDamiaoMotor:
+    """The family registry's factory: a table entry's motor at ``position`` (motor rad) at power-on."""
+    return VirtualDamiaoMotor(m, m.to_joint(position), physics_for(m), now, rate_hz)
+
+
+class VirtualFirmware(VirtualMotorServer):
+    """All Damiao motors of a table, each answering on its channel's virtual bus."""
 
     def __init__(
         self,
@@ -249,6 +274,7 @@ class VirtualFirmware:
         seed: int = 0,
         rx_queue_frames: int = RX_QUEUE_FRAMES,
     ):
+        """``positions``: power-on joint positions (joint units), by joint or in table order; by default the rest pose."""
         now = time.monotonic()
         if positions is None:
             positions = {m.joint: m.rest for m in table.motors}
@@ -256,167 +282,14 @@ class VirtualFirmware:
             positions = dict(zip(table.joints, positions, strict=True))
         physics = physics or {}
         self.table = table
-        self.motors: dict[str, VirtualMotor] = {
-            m.joint: VirtualMotor(m, float(positions[m.joint]), physics.get(m.joint) or physics_for(m), now, rate_hz) for m in table.motors
-        }
-        self._channels: dict[str, list[VirtualMotor]] = {}
-        for motor in self.motors.values():
-            self._channels.setdefault(motor.spec.channel or channel, []).append(motor)
-        self._lock = threading.RLock()
-        self._rng = random.Random(seed)
-        self._stop = threading.Event()
-        self._jammed = threading.Event()
-        self._bus_off: set[str] = set()
-        self._buses: dict[str, can.BusABC] = {}
-        self._threads: list[threading.Thread] = []
-        self._rx_queue_frames = rx_queue_frames
-        self.frames_received = 0
-        self.errors: list[str] = []  # firmware bugs met while serving (a frame that broke the simulator)
-
-    # --- lifecycle ----------------------------------------------------------------------------------------
-
-    def start(self) -> VirtualFirmware:
-        for channel, motors in self._channels.items():
-            bus = can.Bus(interface="virtual", channel=channel, rx_queue_size=self._rx_queue_frames)
-            self._buses[channel] = bus
-            thread = threading.Thread(target=self._serve, args=(channel, bus, motors), name=f"virtual-firmware-{channel}", daemon=True)
-            self._threads.append(thread)
-            thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        for thread in self._threads:
-            thread.join(timeout=5)
-        for bus in self._buses.values():
-            bus.shutdown()
-        self._threads.clear()
-        self._buses.clear()
-
-    def __enter__(self) -> VirtualFirmware:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    # --- inspection ---------------------------------------------------------------------------------------
-
-    def motor(self, joint: str) -> VirtualMotor:
-        return self.motors[joint]
-
-    def positions(self) -> dict[str, float]:
-        """Joint positions now (joint units), every motor stepped to the present."""
-        now = time.monotonic()
-        with self._lock:
-            for motor in self.motors.values():
-                motor.advance(now)
-            return {joint: motor.joint_position for joint, motor in self.motors.items()}
+        channels: dict[str, list[VirtualDamiaoMotor]] = {}
+        for m in table.motors:
+            motor = VirtualDamiaoMotor(m, float(positions[m.joint]), physics.get(m.joint) or physics_for(m), now, rate_hz)
+            channels.setdefault(m.channel or channel, []).append(motor)
+        super().__init__(channels, seed=seed, rx_queue_frames=rx_queue_frames, name="virtual-firmware")
 
     def states(self) -> dict[str, MotorState]:
-        now = time.monotonic()
+        """Each motor's state nibble now."""
         with self._lock:
-            for motor in self.motors.values():
-                motor.advance(now)
+            self._present()
             return {joint: motor.state for joint, motor in self.motors.items()}
-
-    # --- fault injection ----------------------------------------------------------------------------------
-
-    def _targets(self, joints: Sequence[str] | str | None) -> list[VirtualMotor]:
-        if joints is None:
-            return list(self.motors.values())
-        return [self.motors[j] for j in ([joints] if isinstance(joints, str) else joints)]
-
-    def drop_replies(self, fraction: float, joints: Sequence[str] | str | None = None) -> None:
-        with self._lock:
-            for motor in self._targets(joints):
-                motor.drop = fraction
-
-    def delay_replies(self, fraction: float, delay_s: float, joints: Sequence[str] | str | None = None) -> None:
-        with self._lock:
-            for motor in self._targets(joints):
-                motor.delay, motor.delay_s = fraction, delay_s
-
-    def silence(self, joint: str) -> None:
-        """The motor stops answering anything (unpowered, miswired, wrong id)."""
-        with self._lock:
-            self.motors[joint].silent = True
-
-    def inject_fault(self, joint: str, fault: MotorState) -> None:
-        if not MotorState(fault).is_fault:
-            raise ValueError(f"{fault!r} is not a fault nibble (0x8 and above)")
-        with self._lock:
-            motor = self.motors[joint]
-            motor.advance(time.monotonic())
-            motor.latch(MotorState(fault))
-
-    def stick(self, joint: str) -> None:
-        """The joint jams where it is (a collision or a stripped gear); the motor keeps pushing."""
-        with self._lock:
-            self.motors[joint].stuck = True
-
-    def bus_off(self, channel: str | None = None) -> None:
-        """The controller goes bus-off: one error frame with CAN_ERR_BUSOFF, then silence on that channel."""
-        channel = channel or next(iter(self._channels))
-        with self._lock:
-            self._bus_off.add(channel)
-        self._buses[channel].send(
-            can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, is_extended_id=False, dlc=8, data=bytes(8))
-        )
-
-    def jam(self) -> None:
-        """Stop draining the receive buffers: once they are full the host's sends fail (ENOBUFS)."""
-        self._jammed.set()
-
-    # --- serving ------------------------------------------------------------------------------------------
-
-    def _serve(self, channel: str, bus: can.BusABC, motors: list[VirtualMotor]) -> None:
-        by_id = {}
-        for m in motors:
-            for arb in (m.spec.motor_id, POS_VEL_BASE + m.spec.motor_id, VEL_BASE + m.spec.motor_id):
-                by_id[arb] = m
-        by_register_id = {m.spec.motor_id: m for m in motors}
-        delayed: list[tuple[float, int, can.Message]] = []
-        order = itertools.count()
-        while not self._stop.is_set():
-            if self._jammed.is_set():
-                time.sleep(0.005)
-                continue
-            wait = 0.01 if not delayed else max(0.0, min(0.01, delayed[0][0] - time.monotonic()))
-            msg = bus.recv(timeout=wait)
-            now = time.monotonic()
-            while delayed and delayed[0][0] <= now:
-                self._send(bus, heapq.heappop(delayed)[2])
-            if msg is None or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-                continue
-            self.frames_received += 1
-            with self._lock:
-                if channel in self._bus_off:
-                    continue
-                if msg.arbitration_id == REGISTER_ID:
-                    motor = by_register_id.get(int.from_bytes(bytes(msg.data[:2]).ljust(2, b"\0"), "little"))
-                else:
-                    motor = by_id.get(msg.arbitration_id)
-                if motor is None or motor.silent:
-                    continue
-                try:
-                    payload = motor.handle(msg.arbitration_id, bytes(msg.data), now)
-                except ProtocolError:
-                    continue  # a real motor ignores a frame it cannot parse
-                except Exception as err:  # noqa: BLE001 - keep serving; tests assert this list stays empty
-                    self.errors.append(f"{motor.spec.joint}: {type(err).__name__}: {err}")
-                    continue
-                if payload is None or self._rng.random() < motor.drop:
-                    continue
-                reply = can.Message(arbitration_id=motor.spec.master_id, data=payload, is_extended_id=False)
-                late = self._rng.random() < motor.delay
-            if late:
-                heapq.heappush(delayed, (now + motor.delay_s, next(order), reply))
-            else:
-                self._send(bus, reply)
-
-    @staticmethod
-    def _send(bus: can.BusABC, msg: can.Message) -> None:
-        try:
-            bus.send(msg, timeout=0.05)
-        except can.CanOperationError:
-            pass  # the host's bus went away; nothing on the motor side to do about it

@@ -1,6 +1,6 @@
-"""Virtual RobStride motors answering on a python-can bus, with fault injection.
+"""Simulated RobStride motors, for tests and the virtual robot: each plugs into the one virtual-motor server.
 
-Each ``VirtualRobstrideMotor`` answers the frames of ``firmware_bridge.robstride`` the way
+Each ``VirtualRobstrideMotor`` answers the frames of ``firmware_bridge.robstride.frames`` the way
 the firmware does: get-id with its MCU uid; enable, stop (clearing faults on request), set
 zero, parameter writes and MIT commands with a type-2 feedback frame; parameter reads with
 a read reply (a failed one for an index it lacks); active reporting as a feedback frame
@@ -18,29 +18,28 @@ checking it there. Other run modes are stored and read back but run no control l
 torque). Physics is integrated lazily in fixed ``1/rate_hz`` steps when a frame or a report
 is due, so no thread spins between frames.
 
-``VirtualRobstride`` serves its motors from one thread, on the python-can bus it is given
-(any interface: a serial transport works like the ``virtual`` one), or on a
-``can.Bus(interface="virtual", channel=...)`` it opens and closes itself. Faults are
-injected with its methods: ``inject_fault`` (feedback bits and fault word), ``warn``,
-``silence``, ``reset_mode``, ``drop_replies``, ``delay_replies``.
+``VirtualRobstride`` is a ``VirtualMotorServer`` (``firmware_bridge.rehearsal.server``: the
+thread, the timing and the fault-injection API every family shares) for RobStride motors on
+one python-can bus it is given (any interface: a serial transport works like the ``virtual``
+one), or on a ``can.Bus(interface="virtual", channel=...)`` it opens and closes itself. Its
+own additions: ``inject_fault`` in feedback bits and fault word, ``warn``, ``reset_mode``,
+``modes`` and ``back_drive``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import heapq
-import itertools
 import math
-import random
-import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import can
 
-from firmware_bridge.errors import ProtocolError
-from firmware_bridge.robstride import (
+from firmware_bridge.motor_protocol import Status
+from firmware_bridge.motor_table import JointMotor
+from firmware_bridge.rehearsal.server import RX_QUEUE_FRAMES, VirtualMotor, VirtualMotorServer
+from firmware_bridge.robstride.frames import (
     CAN_TIMEOUT_COUNTS_PER_S,
     HOST_ID,
     MAX_MOTOR_ID,
@@ -71,6 +70,7 @@ from firmware_bridge.robstride import (
     encode_read_param_reply,
     split_id,
 )
+from firmware_bridge.robstride.protocol import status_of
 
 AMBIENT_C = 25.0
 MAX_CATCH_UP_STEPS = 5000  # beyond this much silence (5 s at 1 kHz) the joint has long settled
@@ -152,12 +152,15 @@ def default_parameters(spec: VirtualMotorSpec) -> dict[Param, int | float]:
     }
 
 
-class VirtualRobstrideMotor:
+class VirtualRobstrideMotor(VirtualMotor):
     """One RobStride motor's firmware: mode, fault latch, parameters, watchdog, reports, dynamics."""
+
+    extended_ids = True
 
     def __init__(self, spec: VirtualMotorSpec, host_id: int, now: float, rate_hz: float):
         if not 0 <= spec.motor_id <= MAX_MOTOR_ID:
             raise ValueError(f"motor id {spec.motor_id} is outside 0..127")
+        super().__init__(spec.label, spec.motor_id)
         self.spec, self.physics, self.ranges, self.dt = spec, spec.physics, spec.ranges, 1.0 / rate_hz
         self.uid = bytes(spec.uid) if spec.uid is not None else b"RS" + bytes(5) + bytes([spec.motor_id])
         self.host_id = host_id  # replies go here; every request that names a host updates it
@@ -175,18 +178,35 @@ class VirtualRobstrideMotor:
         self.reporting = False
         self.next_report = now
         self.outbox: list[Frame] = []  # frames the motor sends on its own (fault reports)
-        # Fault injection
-        self.silent = False
-        self.drop = self.delay = self.delay_s = 0.0
-
-    @property
-    def motor_id(self) -> int:
-        return self.spec.motor_id
 
     @property
     def position(self) -> float:
-        """Reported position, rad."""
+        """Reported position, motor rad."""
         return self.p - self.zero
+
+    @property
+    def status(self) -> Status:
+        return status_of(self.mode, self.faults)
+
+    def addressed(self, arbitration_id: int, data: bytes) -> bool:
+        return arbitration_id & 0xFF == self.motor_id  # a request's target byte is the motor id
+
+    def next_due(self) -> float | None:
+        return self.next_report if self.reporting else None
+
+    def on_silence(self, silent: bool) -> None:
+        self.reporting = False
+        self.outbox.clear()
+
+    def inject_fault(
+        self, faults: FeedbackFault = FeedbackFault(0), word: FaultWord | None = None, warnings: WarningWord = WarningWord(0)
+    ) -> None:
+        """Latch faults: ``faults`` show in every feedback frame, ``word`` (mapped from ``faults`` when omitted)
+        in the 0x15 report. Either one disables the motor until a stop with clear-faults."""
+        word = fault_word_for(FeedbackFault(faults)) if word is None else FaultWord(word)
+        if not (faults or word):
+            raise ValueError("inject_fault needs at least one fault bit")
+        self.latch(FeedbackFault(faults), word, WarningWord(warnings))
 
     @property
     def run_mode(self) -> int:
@@ -351,6 +371,8 @@ class VirtualRobstrideMotor:
         if self.mode is MotorMode.MOTOR:
             speed = float(self.params[Param.LIMIT_SPD])
             v = min(max(v, -speed), speed)
+        if self.stuck:  # the jammed shaft does not turn, whatever the motor pushes
+            v = 0.0
         self.torque, self.v = tau, v
         self.p += v * dt
         heat = 55.0 * (tau / ph.rated_torque) ** 2  # K above ambient at steady state
@@ -359,7 +381,12 @@ class VirtualRobstrideMotor:
             self.latch(FeedbackFault.OVER_TEMPERATURE, FaultWord.MOTOR_OVER_TEMPERATURE)
 
 
-class VirtualRobstride:
+def virtual_motor(m: JointMotor, position: float, now: float, rate_hz: float = 1000.0) -> VirtualRobstrideMotor:
+    """The family registry's factory: a table entry's motor at ``position`` (motor rad) at power-on."""
+    return VirtualRobstrideMotor(VirtualMotorSpec(m.motor_id, m.joint, m.ranges, position=position), HOST_ID, now, rate_hz)
+
+
+class VirtualRobstride(VirtualMotorServer):
     """RobStride motors on one python-can bus, answered from a serving thread."""
 
     def __init__(
@@ -371,6 +398,7 @@ class VirtualRobstride:
         host_id: int = HOST_ID,
         rate_hz: float = 1000.0,
         seed: int = 0,
+        rx_queue_frames: int = RX_QUEUE_FRAMES,
     ):
         if (channel is None) == (bus is None):
             raise ValueError("give a virtual channel name or a python-can bus, not both")
@@ -378,183 +406,38 @@ class VirtualRobstride:
         if len(set(ids)) != len(ids):
             raise ValueError(f"motor ids must be unique, got {ids}")
         now = time.monotonic()
-        self.motors: dict[str, VirtualRobstrideMotor] = {m.label: VirtualRobstrideMotor(m, host_id, now, rate_hz) for m in motors}
-        self._by_id = {m.motor_id: m for m in self.motors.values()}
-        self._channel, self._given_bus = channel, bus
-        self._bus: can.BusABC | None = None
-        self._lock = threading.RLock()
-        self._rng = random.Random(seed)
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.frames_received = 0
-        self.errors: list[str] = []  # simulator bugs met while serving (a frame that broke it, not a bad frame)
-
-    # --- lifecycle ----------------------------------------------------------------------------------------
-
-    def start(self) -> VirtualRobstride:
-        if self._thread is not None:
-            return self
-        self._stop.clear()
-        self._bus = self._given_bus or can.Bus(interface="virtual", channel=self._channel)
-        name = self._channel or getattr(self._bus, "channel_info", "bus")
-        self._thread = threading.Thread(target=self._serve, args=(self._bus,), name=f"virtual-robstride-{name}", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        """Stop serving; shut the bus down only when this object opened it (a given bus stays its owner's)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
-            self._thread = None
-        if self._bus is not None and self._given_bus is None:
-            self._bus.shutdown()
-        self._bus = None
-
-    def __enter__(self) -> VirtualRobstride:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
+        name = channel or str(getattr(bus, "channel_info", "bus"))
+        super().__init__(
+            {name: [VirtualRobstrideMotor(m, host_id, now, rate_hz) for m in motors]},
+            buses={name: bus} if bus is not None else None,
+            seed=seed,
+            rx_queue_frames=rx_queue_frames,
+            name="virtual-robstride",
+        )
 
     # --- inspection ---------------------------------------------------------------------------------------
 
-    def motor(self, key: str | int) -> VirtualRobstrideMotor:
-        """A motor by name or by CAN id."""
-        return self._by_id[key] if isinstance(key, int) else self.motors[key]
-
-    def positions(self) -> dict[str, float]:
-        """Reported positions now (rad), every motor stepped to the present."""
-        now = time.monotonic()
-        with self._lock:
-            for m in self.motors.values():
-                m.advance(now)
-            return {name: m.position for name, m in self.motors.items()}
-
     def modes(self) -> dict[str, MotorMode]:
-        now = time.monotonic()
         with self._lock:
-            for m in self.motors.values():
-                m.advance(now)
+            self._present()
             return {name: m.mode for name, m in self.motors.items()}
 
     def back_drive(self, key: str | int, position: float) -> bool:
         """Move a disabled motor by hand to ``position`` (reported rad); False (and nothing moves) while it is enabled."""
-        with self._lock:
-            return self.motor(key).back_drive(position, time.monotonic())
+        return self.act(key, lambda m, now: m.back_drive(position, now))
 
     # --- fault injection ----------------------------------------------------------------------------------
 
-    def _targets(self, keys: Iterable[str | int] | str | int | None) -> list[VirtualRobstrideMotor]:
-        if keys is None:
-            return list(self.motors.values())
-        if isinstance(keys, str | int):
-            keys = [keys]
-        return [self.motor(k) for k in keys]
-
-    def inject_fault(
-        self,
-        key: str | int,
-        faults: FeedbackFault = FeedbackFault(0),
-        word: FaultWord | None = None,
-        warnings: WarningWord = WarningWord(0),
-    ) -> None:
-        """Latch faults: ``faults`` show in every feedback frame, ``word`` (mapped from ``faults`` when omitted)
-        in the 0x15 report. Either one disables the motor until a stop with clear-faults."""
-        word = fault_word_for(FeedbackFault(faults)) if word is None else FaultWord(word)
-        if not (faults or word):
-            raise ValueError("inject_fault needs at least one fault bit")
-        with self._lock:
-            m = self.motor(key)
-            m.advance(time.monotonic())
-            m.latch(FeedbackFault(faults), word, WarningWord(warnings))
-
     def warn(self, key: str | int, warnings: WarningWord = WarningWord.MOTOR_OVER_TEMPERATURE) -> None:
         """Raise a warning: reported in a 0x15 frame, the motor keeps running."""
-        with self._lock:
-            m = self.motor(key)
-            m.advance(time.monotonic())
-            m.latch(FeedbackFault(0), FaultWord(0), WarningWord(warnings))
-
-    def silence(self, key: str | int, silent: bool = True) -> None:
-        """The motor ignores everything and sends nothing (unpowered, miswired, wrong id)."""
-        with self._lock:
-            m = self.motor(key)
-            m.silent, m.reporting = silent, False
-            m.outbox.clear()
+        self.act(key, lambda m, now: m.latch(FeedbackFault(0), FaultWord(0), WarningWord(warnings)))
 
     def reset_mode(self, key: str | int, run_mode: RunMode = RunMode.POSITION_PP) -> None:
         """The motor drops out of motion mode on its own, as after a brown-out: reset mode, run_mode changed,
         active reports off. MIT commands then do nothing until the host rewrites run_mode 0 and enables."""
-        with self._lock:
-            m = self.motor(key)
-            m.advance(time.monotonic())
+
+        def reset(m: VirtualRobstrideMotor, now: float) -> None:
             m.mode, m.cmd, m.reporting = MotorMode.RESET, HOLD_NOTHING, False
             m.params[Param.RUN_MODE] = RunMode(run_mode)
 
-    def drop_replies(self, fraction: float, keys: Iterable[str | int] | str | int | None = None) -> None:
-        """Lose this fraction of every frame the motors send (replies and reports)."""
-        with self._lock:
-            for m in self._targets(keys):
-                m.drop = fraction
-
-    def delay_replies(self, fraction: float, delay_s: float, keys: Iterable[str | int] | str | int | None = None) -> None:
-        """Hold this fraction of the motors' frames back by ``delay_s`` seconds."""
-        with self._lock:
-            for m in self._targets(keys):
-                m.delay, m.delay_s = fraction, delay_s
-
-    # --- serving ------------------------------------------------------------------------------------------
-
-    def _next_wake(self, delayed: list) -> float:
-        """Seconds the serving thread may block in recv: until the next delayed frame or report, at most 10 ms."""
-        now = time.monotonic()
-        due = [delayed[0][0]] if delayed else []
-        with self._lock:
-            due += [m.next_report for m in self.motors.values() if m.reporting and not m.silent]
-        return min([0.01, *(t - now for t in due)])
-
-    def _serve(self, bus: can.BusABC) -> None:
-        delayed: list[tuple[float, int, Frame]] = []
-        order = itertools.count()
-        while not self._stop.is_set():
-            try:
-                msg = bus.recv(timeout=max(0.0, self._next_wake(delayed)))
-            except can.CanError:
-                msg = None  # a transport hiccup (or a cable unplugged); keep serving,
-                self._stop.wait(0.005)  # but never spin on a dead link
-            now = time.monotonic()
-            outgoing: list[tuple[VirtualRobstrideMotor, Frame]] = []
-            with self._lock:
-                if msg is not None and msg.is_extended_id and not (msg.is_error_frame or msg.is_remote_frame):
-                    self.frames_received += 1
-                    motor = self._by_id.get(msg.arbitration_id & 0xFF)  # a request's target is the motor id
-                    if motor is not None and not motor.silent:
-                        try:
-                            outgoing += [(motor, f) for f in motor.handle(msg.arbitration_id, bytes(msg.data), now)]
-                        except ProtocolError:
-                            pass  # a real motor ignores a frame it cannot parse
-                        except Exception as err:  # noqa: BLE001 - keep serving; tests assert this list stays empty
-                            self.errors.append(f"{motor.spec.label}: {type(err).__name__}: {err}")
-                for motor in self.motors.values():
-                    if not motor.silent:
-                        outgoing += [(motor, f) for f in motor.due(now)]
-                sends = []
-                for motor, frame in outgoing:
-                    if self._rng.random() < motor.drop:
-                        continue
-                    if self._rng.random() < motor.delay:
-                        heapq.heappush(delayed, (now + motor.delay_s, next(order), frame))
-                    else:
-                        sends.append(frame)
-            while delayed and delayed[0][0] <= now:
-                sends.append(heapq.heappop(delayed)[2])
-            for frame in sends:
-                self._send(bus, frame)
-
-    @staticmethod
-    def _send(bus: can.BusABC, frame: Frame) -> None:
-        try:
-            bus.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=True), timeout=0.05)
-        except can.CanError:
-            pass  # the host's side went away; nothing on the motor side to do about it
+        self.act(key, reset)

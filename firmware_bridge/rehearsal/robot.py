@@ -7,32 +7,35 @@
     ...
     robot.stop()
 
-- Damiao motors are served by one ``VirtualFirmware``, RobStride motors by one ``VirtualRobstride``
-  per channel, so a mixed table (the DIYRobot's RobStride arms with its Damiao base and lift) works.
+- Every motor is its family's virtual motor (``families.virtual_motor_for``), all served by one
+  ``VirtualMotorServer``, so a mixed table (the DIYRobot's RobStride arms with its Damiao base and
+  lift) works and a new family needs nothing here.
 - A channel whose interface is ``robstride_at`` keeps it: its device becomes one end of a
-  ``SerialCable`` and the channel's ``VirtualRobstride`` serves a ``RobStrideATBus`` opened on the
+  ``SerialCable`` and the server serves that channel on a ``RobStrideATBus`` opened on the
   other end, so every frame crosses the pseudo-terminals as the adapter's AT bytes, both ways.
   Closing that cable (``cables[name].close()``) unplugs the adapter.
 - Every other channel becomes an in-process python-can ``virtual`` bus whose name is unique to
   this robot (``CHANNEL-NAME``; motors without a channel are on ``CHANNEL`` itself).
 
-Faults are injected through the family's own simulator (``damiao``, ``robstride[channel]``) or,
-by joint, with ``inject_fault`` and ``silence``.
+Faults are injected by joint through ``server`` (the shared API: ``drop_replies``, ``silence``,
+``inject_fault`` in the family's terms...), or with ``inject_fault`` and ``silence`` here.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Mapping
 
+from firmware_bridge.damiao.frames import MotorState
 from firmware_bridge.errors import MotorTableError
+from firmware_bridge.families import virtual_motor_for
+from firmware_bridge.motor_protocol import Status
 from firmware_bridge.motor_table import ChannelSpec, MotorTable
-from firmware_bridge.protocol import MotorState
-from firmware_bridge.robstride import FeedbackFault, MotorMode
-from firmware_bridge.robstride_at import RobStrideATBus
-from firmware_bridge.serial_cable import SerialCable
-from firmware_bridge.virtual_firmware import VirtualFirmware, VirtualMotor
-from firmware_bridge.virtual_robstride import VirtualMotorSpec, VirtualRobstride, VirtualRobstrideMotor
+from firmware_bridge.rehearsal.serial_cable import SerialCable
+from firmware_bridge.rehearsal.server import VirtualMotor, VirtualMotorServer
+from firmware_bridge.robstride.at_adapter import RobStrideATBus
+from firmware_bridge.robstride.frames import FeedbackFault, MotorMode
 
 AT_INTERFACE = "robstride_at"
 
@@ -56,8 +59,7 @@ class VirtualRobot:
             if m.channel in self._at and m.family != "robstride":
                 # The AT adapter carries only 29-bit frames; a Damiao motor (11-bit ids) cannot be reached through it.
                 raise MotorTableError(f"{table.source}: {m.label()}: a {m.family} motor cannot be on {AT_INTERFACE} channel {m.channel!r}")
-        self.damiao: VirtualFirmware | None = None
-        self.robstride: dict[str | None, VirtualRobstride] = {}  # by table channel (None: the robot channel)
+        self.server: VirtualMotorServer | None = None  # every motor of the table, once started
         self.cables: dict[str, SerialCable] = {}  # by table channel, the robstride_at ones
         self.at_buses: dict[str, RobStrideATBus] = {}  # the motor-side end of each cable
         self._family = {m.joint: m.family for m in table.motors}
@@ -82,22 +84,13 @@ class VirtualRobot:
                 else:
                     channels.append(ChannelSpec(name, "virtual", self._devices[name]))
             self.table = dataclasses.replace(table, channels=tuple(channels))
-            damiao = [dataclasses.replace(m, channel=self._devices[m.channel]) for m in table.motors if m.family == "damiao"]
-            if damiao:  # VirtualFirmware serves each motor on the virtual bus its channel names
-                positions = {m.joint: m.to_joint(self._positions[m.joint]) if m.joint in self._positions else m.rest for m in damiao}
-                damiao_table = dataclasses.replace(table, motors=tuple(damiao), channels=())
-                self.damiao = VirtualFirmware(damiao_table, self.channel, positions=positions).start()
-            groups: dict[str | None, list[VirtualMotorSpec]] = {}
+            now = time.monotonic()
+            served: dict[str, list[VirtualMotor]] = {}
             for m in table.motors:
-                if m.family == "robstride":
-                    position = self._positions.get(m.joint, m.to_motor(m.rest))
-                    groups.setdefault(m.channel, []).append(VirtualMotorSpec(m.motor_id, m.joint, m.ranges, position=position))
-            for name, specs in groups.items():
-                if name in self.at_buses:
-                    arm = VirtualRobstride(specs, bus=self.at_buses[name])
-                else:
-                    arm = VirtualRobstride(specs, self._devices[name])
-                self.robstride[name] = arm.start()
+                position = self._positions.get(m.joint, m.to_motor(m.rest))
+                served.setdefault(self._devices[m.channel], []).append(virtual_motor_for(m.family)(m, position, now))
+            buses = {self._devices[name]: bus for name, bus in self.at_buses.items()}
+            self.server = VirtualMotorServer(served, buses=buses, name="virtual-robot").start()
         except BaseException:
             self.stop()
             raise
@@ -105,14 +98,12 @@ class VirtualRobot:
 
     def stop(self) -> None:
         """Stop every simulator, close the motor-side buses, unplug the cables; safe to call twice."""
-        for arm in self.robstride.values():
-            arm.stop()
+        if self.server is not None:
+            self.server.stop()
         for bus in self.at_buses.values():
             bus.shutdown()
         for cable in self.cables.values():
             cable.close()
-        if self.damiao is not None:
-            self.damiao.stop()
 
     def __enter__(self) -> VirtualRobot:
         return self.start()
@@ -122,48 +113,44 @@ class VirtualRobot:
 
     # --- inspection ---------------------------------------------------------------------------------------
 
-    def motor(self, joint: str) -> VirtualMotor | VirtualRobstrideMotor:
-        """A simulated motor by joint name (a Damiao ``VirtualMotor`` or a ``VirtualRobstrideMotor``)."""
-        if self._family.get(joint) == "damiao" and self.damiao is not None:
-            return self.damiao.motor(joint)
-        return self._arm_of(joint).motor(joint)
+    def motor(self, joint: str) -> VirtualMotor:
+        """A simulated motor by joint name (a Damiao ``VirtualDamiaoMotor`` or a ``VirtualRobstrideMotor``)."""
+        return self.server.motor(joint)
+
+    def positions(self) -> dict[str, float]:
+        """Every motor's reported position now, in its family's units (Damiao: joint units; RobStride: motor rad)."""
+        return self.server.positions()
+
+    def statuses(self) -> dict[str, Status]:
+        return self.server.statuses()
 
     def states(self) -> dict[str, MotorState]:
         """The Damiao motors' states by joint."""
-        return self.damiao.states() if self.damiao is not None else {}
+        return {j: MotorState(s.code) for j, s in self.statuses().items() if self._family[j] == "damiao"}
 
     def modes(self) -> dict[str, MotorMode]:
         """The RobStride motors' modes by joint."""
-        return {joint: mode for arm in self.robstride.values() for joint, mode in arm.modes().items()}
+        return {j: MotorMode[s.mode] for j, s in self.statuses().items() if self._family[j] == "robstride"}
 
     def disabled(self) -> bool:
         """True when no simulated motor is enabled (Damiao disabled or faulted, RobStride in reset mode)."""
-        return all(s is not MotorState.ENABLED for s in self.states().values()) and set(self.modes().values()) <= {MotorMode.RESET}
+        return not any(s.enabled for s in self.statuses().values())
+
+    def back_drive(self, joint: str, position: float) -> bool:
+        """A hand moves a disabled RobStride motor to ``position`` (reported motor rad); False while it is enabled."""
+        return self.server.act(joint, lambda m, now: m.back_drive(position, now))
 
     @property
     def errors(self) -> list[str]:
         """Simulator bugs met while serving, from every family (tests assert this stays empty)."""
-        arms = [e for arm in self.robstride.values() for e in arm.errors]
-        return (self.damiao.errors if self.damiao is not None else []) + arms
+        return list(self.server.errors) if self.server is not None else []
 
     # --- fault injection ----------------------------------------------------------------------------------
 
     def inject_fault(self, joint: str, fault: MotorState | FeedbackFault) -> None:
         """Latch a fault on one motor: a Damiao ``MotorState`` fault nibble, or RobStride ``FeedbackFault`` bits."""
-        if self._family.get(joint) == "damiao":
-            self.damiao.inject_fault(joint, fault)
-        else:
-            self._arm_of(joint).inject_fault(joint, FeedbackFault(fault))
+        self.server.inject_fault(joint, fault)
 
     def silence(self, joint: str) -> None:
         """The motor stops answering (unpowered, miswired)."""
-        if self._family.get(joint) == "damiao":
-            self.damiao.silence(joint)
-        else:
-            self._arm_of(joint).silence(joint)
-
-    def _arm_of(self, joint: str) -> VirtualRobstride:
-        for arm in self.robstride.values():
-            if joint in arm.motors:
-                return arm
-        raise KeyError(f"no virtual motor drives {joint!r}")
+        self.server.silence(joint)

@@ -1,4 +1,4 @@
-"""Damiao DM motors behind ``MotorProtocol``: ``protocol.py``'s frames, and Damiao's start-up registers.
+"""Damiao DM motors behind ``MotorProtocol``: the frames of ``damiao.frames``, and Damiao's start-up registers.
 
 Start-up reads PMAX/VMAX/TMAX back (the frames map onto them, so a motor whose
 registers disagree with the table's model would scale every command wrongly),
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from firmware_bridge import protocol as dm
+from firmware_bridge.damiao import frames as dm
 from firmware_bridge.errors import ProtocolError
 from firmware_bridge.motor_protocol import Feedback, Frame, MotorProtocol, SetupStep, Status, StepKind
 from firmware_bridge.motor_table import JointMotor, MotorTable
