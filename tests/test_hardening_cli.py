@@ -32,8 +32,9 @@ def squeezed(output: str) -> str:
 
 
 def tail(path: Path) -> str:
-    """What a message surely shows of a path: long ones are shortened in the middle."""
-    return str(Path(path.parent.name, path.name))
+    """What a message surely shows of a path: long ones are shortened in the middle, their last 40 characters kept
+    (kinrt_edge/core/text.py)."""
+    return str(path)[-36:]
 
 
 def assert_one_clear_error(result, *needles, code=1):
