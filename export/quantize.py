@@ -8,8 +8,9 @@ Methods (QUANTIZATIONS):
                 quantized per block of 32 inside the kernel (not per tensor), the prefix in fp32 (ACCURACY_LEVEL).
   int4          the same with 4-bit weights (half the weight bytes again, coarser).
   int8-tokens   the prefix graph's products in int8 with one activation scale per token (row) instead of per tensor,
-                8-bit weights per output column, both sides unsigned so AVX2 computes them exactly (export/per_token.py);
-                the expert graphs stay fp32 (PER_TOKEN_GRAPHS).
+                8-bit weights per output column, stored unsigned (u8 x u8, exact on AVX2; export/per_token.py); the
+                runtime runs them as u8 x s8 where this CPU computes that exactly and faster (VNNI, AMX: picked at load,
+                kinrt_edge/runtime/kernel_forms.py); the expert graphs stay fp32 (PER_TOKEN_GRAPHS).
 Attention products (both sides computed) stay fp32, as do the action in/out projections and the router (keep_fp32).
 The graphs keep their names and IO, so the runtime loads a variant like any bundle; the manifest names the method in
 `quantization` and records the variant's fidelity against the fp32 bundle it came from, which must pass the gate
@@ -234,7 +235,7 @@ def _details(method: str) -> dict:
         }
     if method == "int8-tokens":
         return {
-            "tool": "export/per_token.py (com.microsoft MatMulIntegerToFloat, u8 x u8)",
+            "tool": "export/per_token.py (com.microsoft MatMulIntegerToFloat; the product form is picked at load: kinrt_edge/runtime/kernel_forms.py)",
             "weights": "int8 per output column, symmetric, full 8 bits (stored as uint8, zero point 128)",
             "activations": "int8 per token (row), symmetric, computed per call (stored as uint8, zero point 128)",
             "graphs": list(PER_TOKEN_GRAPHS),

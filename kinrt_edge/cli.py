@@ -147,6 +147,8 @@ def check(
     Console().print(
         f"expert {out.expert} (router probs {probs}); actions {out.actions.shape}, finite: {bool(np.isfinite(out.actions).all())}"
     )
+    if policy.integer_form is not None:  # the manifest names the method; the form is this CPU's (runtime/kernel_forms.py)
+        Console().print(f"{m.quantization} integer products: {escape(policy.integer_form.describe())}")
 
 
 @app.command("eval")

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 from kinrt_edge.bench import flops, schema, sources, stats
 from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ConfigError
+from kinrt_edge.runtime import kernel_forms
 from kinrt_edge.runtime.bundle import load_bundle
 
 
@@ -37,7 +38,7 @@ def bench_report(tiny_checkpoint, tiny_bundle, tmp_path_factory) -> dict:
     ]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
-    for name in ("torch", "ort", "ort-int8", "sgemm peak", "fidelity", "SafetyLayer.check"):
+    for name in ("torch", "ort", "ort-int8", "sgemm peak", "fidelity", "SafetyLayer.check", "int8-tokens integer products here"):
         assert name in result.output
     return json.loads((out / "bench.json").read_text())
 
@@ -46,6 +47,8 @@ def test_report_follows_the_schema(bench_report):
     schema.validate(bench_report)
     assert set(bench_report["backends"]) == {"torch", "ort", "ort-int8"}
     assert bench_report["settings"]["threads"] == 1
+    form = bench_report["machine"]["integer_form"]  # this CPU's, from the probe (kinrt_edge/runtime/kernel_forms.py)
+    assert form["form"] == kernel_forms.choose(form["probe"]).form and "probe: u8 x s8 max error" in form["reason"]
 
 
 def test_schema_rejects_a_broken_report(bench_report):

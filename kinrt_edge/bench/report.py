@@ -15,6 +15,8 @@ def print_report(report: dict, console: Console) -> None:
         f"{s['threads']} threads, {s['iters']} rounds after {s['warmup']} warm-up, T={s['steps']}; "
         f"load average at start {m['load_average'][0]:.2f}"
     )
+    if "integer_form" in m:  # reports written before the forms have none
+        console.print(f"int8-tokens integer products here: {m['integer_form']['form']} ({m['integer_form']['reason']})")
     backends = report["backends"]
     stages = [st for st in STAGE_ORDER if any(st in b["stages"] for b in backends.values())]
     stages += sorted({st for b in backends.values() for st in b["stages"]} - set(stages))

@@ -423,8 +423,11 @@ def _probe(args: list[str], env: dict) -> dict:
 def machine_info() -> dict:
     import datetime as dt
     import platform
+    from dataclasses import asdict
 
     import onnxruntime
+
+    from kinrt_edge.runtime import kernel_forms
 
     model = platform.processor() or "unknown"
     try:
@@ -441,4 +444,6 @@ def machine_info() -> dict:
         "numpy": np.__version__,
         "load_average": list(os.getloadavg()),
         "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        # the form int8-tokens bundles run in on this CPU, and why (the probe, cached; runtime/kernel_forms.py)
+        "integer_form": asdict(kernel_forms.pick(kernel_forms.METHODS[0])),
     }

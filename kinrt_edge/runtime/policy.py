@@ -27,6 +27,7 @@ from kinrt_edge.core import transforms
 from kinrt_edge.core.errors import BundleError, ConfigError, ObservationError
 from kinrt_edge.core.graph_io import EXPERT_INDEX_INPUT, EXPERT_INPUTS, EXPERT_OUTPUTS, LEGACY_EXPERT_INPUTS, PREFIX_OUTPUTS, GraphSpec
 from kinrt_edge.core.manifest import CONTRACT_KEY, Manifest
+from kinrt_edge.runtime import kernel_forms
 from kinrt_edge.runtime.bundle import load_bundle
 
 ORT_DTYPES = {"tensor(float)": "float", "tensor(bool)": "bool", "tensor(int64)": "int64"}
@@ -130,10 +131,15 @@ class Policy:
         experts: Sequence[int] | None = None,
         spinning: bool = False,
         merged: bool = True,
+        integer_form: str | None = None,
+        integer_probe: dict | None = None,
     ):
         """``experts``: load only these (memory figures); ``merged``: run all experts from the bundle's merged graph
-        when it has one and all are loaded (False: one session per expert graph, for comparison)."""
+        when it has one and all are loaded (False: one session per expert graph, for comparison). A quantized
+        bundle's integer products run in the form this CPU computes exactly and fastest (kernel_forms.py):
+        ``integer_form`` forces one the probe found exact, ``integer_probe`` decides by a given probe result."""
         self.manifest = manifest
+        self.integer_form = kernel_forms.pick(manifest.quantization, integer_form, integer_probe)  # None: fp32 or other methods
         self.transform = manifest.transform()
         self.providers = resolve_providers(providers)
         opts = session_options(threads, spinning)
@@ -157,9 +163,20 @@ class Policy:
         experts: Sequence[int] | None = None,
         spinning: bool = False,
         merged: bool = True,
+        integer_form: str | None = None,
+        integer_probe: dict | None = None,
     ) -> Policy:
         manifest = load_bundle(bundle_dir, verify=verify)
-        return cls(manifest, threads=threads, providers=providers, experts=experts, spinning=spinning, merged=merged)
+        return cls(
+            manifest,
+            threads=threads,
+            providers=providers,
+            experts=experts,
+            spinning=spinning,
+            merged=merged,
+            integer_form=integer_form,
+            integer_probe=integer_probe,
+        )
 
     @property
     def loaded_experts(self) -> list[int]:
@@ -188,8 +205,18 @@ class Policy:
 
     def _session(self, spec: GraphSpec, opts: ort.SessionOptions) -> ort.InferenceSession:
         path = self.manifest.path(spec.file)
+        model: str | bytes = str(path)
+        if self.integer_form is not None and self.integer_form.form == kernel_forms.SIGNED:
+            try:
+                rewritten, changed = kernel_forms.signed_weights(path.read_bytes())
+            except BundleError as err:
+                raise BundleError(f"{path}: {err}; re-export the bundle") from None
+            if changed:
+                model = rewritten
+                # a graph given as bytes finds its external data here (all of a bundle's graphs share its folder)
+                opts.add_session_config_entry("session.model_external_initializers_file_folder_path", str(path.parent))
         try:
-            session = ort.InferenceSession(str(path), opts, providers=self.providers)
+            session = ort.InferenceSession(model, opts, providers=self.providers)
         except Exception as err:  # ORT raises its own exception types for bad protobufs / external data
             raise BundleError(
                 f"{path}: onnxruntime cannot load this graph ({str(err).splitlines()[0][:300]}); re-export the bundle"
