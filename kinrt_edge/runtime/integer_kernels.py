@@ -41,9 +41,11 @@ from kinrt_edge.runtime import onnx_wire as w
 
 UNSIGNED_PRODUCT, SIGNED_PRODUCT = "u8 x u8", "u8 x s8"
 PRODUCTS = (UNSIGNED_PRODUCT, SIGNED_PRODUCT)
-# (rows, K, columns): K = 512 keeps every exact sum (<= 512 * 128 * 127) below 2^24, so float outputs hold them exactly
-PROBE_SHAPE = (64, 512, 256)
-PROBE_ROUNDS = 20
+# (rows, K, columns): K = 512 keeps every exact sum (<= 512 * 128 * 127) below 2^24, so float outputs hold them exactly;
+# 33 M multiply-adds, a few ms: large enough that the kernels' speeds, not the call overhead, are timed (at 64 x 512 x
+# 256 the two forms timed alike on AVX2, at 256 x 1024 x 1024 u8 x s8 was 1.42x; export/studies/integer_kernels.py)
+PROBE_SHAPE = (128, 512, 512)
+PROBE_ROUNDS = 12
 # CPU flags that decide MLAS's 8-bit kernels (x86 /proc/cpuinfo "flags", ARM64 "Features"): recorded with the probe
 KERNEL_FLAGS = ("avx2", "avx512bw", "avx512_vnni", "avx_vnni", "avx_vnni_int8", "amx_int8", "amx_tile", "asimddp", "i8mm")
 CACHE_VERSION = 1
@@ -132,8 +134,11 @@ def run_probe(rounds: int = PROBE_ROUNDS) -> dict:
 
 
 def _valid(entry) -> bool:
+    """A probe of this version's product (another shape: measured again) with every figure in place."""
     try:
-        return all(int(entry["products"][p]["max_abs_error"]) >= 0 and float(entry["products"][p]["best_ms"]) > 0 for p in PRODUCTS)
+        return entry["shape"] == list(PROBE_SHAPE) and all(
+            int(entry["products"][p]["max_abs_error"]) >= 0 and float(entry["products"][p]["best_ms"]) > 0 for p in PRODUCTS
+        )
     except (KeyError, TypeError, ValueError):
         return False
 
