@@ -37,7 +37,6 @@ import numpy as np
 import onnxruntime as ort
 
 from kinrt_edge.core.fsio import write_json
-from kinrt_edge.runtime import onnx_wire as w
 
 UNSIGNED_PRODUCT, SIGNED_PRODUCT = "u8 x u8", "u8 x s8"
 PRODUCTS = (UNSIGNED_PRODUCT, SIGNED_PRODUCT)
@@ -92,18 +91,24 @@ def _operands(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 def product_model(weights: np.ndarray) -> bytes:
     """MatMulIntegerToFloat(a u8 with zero point 128, weights, scales 1): u8 weights get zero point 128, s8 none."""
+    from onnx import TensorProto, helper, numpy_helper  # the probe runs for int8-tokens bundles only
+
     m, k, n = PROBE_SHAPE
     inputs = ["a", "b", "one", "one", "zero_point"] + (["zero_point"] if weights.dtype == np.uint8 else [])
-    graph = [
-        w.node("MatMulIntegerToFloat", inputs, ["y"], domain="com.microsoft"),
-        w.text(w.GRAPH_NAME, "integer_kernel_probe"),
-        w.tensor("b", weights),
-        w.tensor("one", np.array(1.0, np.float32)),
-        w.tensor("zero_point", np.array(128, np.uint8)),
-        w.value_info(w.GRAPH_INPUT, "a", w.UINT8, (m, k)),
-        w.value_info(w.GRAPH_OUTPUT, "y", w.FLOAT, (m, n)),
+    initializers = [
+        numpy_helper.from_array(weights, "b"),
+        numpy_helper.from_array(np.array(1.0, np.float32), "one"),
+        numpy_helper.from_array(np.array(128, np.uint8), "zero_point"),
     ]
-    return w.model(graph, {"": 17, "com.microsoft": 1})
+    graph = helper.make_graph(
+        [helper.make_node("MatMulIntegerToFloat", inputs, ["y"], domain="com.microsoft")],
+        "integer_kernel_probe",
+        [helper.make_tensor_value_info("a", TensorProto.UINT8, [m, k])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [m, n])],
+        initializers,
+    )
+    opsets = [helper.make_opsetid("", 17), helper.make_opsetid("com.microsoft", 1)]
+    return helper.make_model(graph, opset_imports=opsets, ir_version=8).SerializeToString()
 
 
 def run_probe(rounds: int = PROBE_ROUNDS) -> dict:

@@ -11,20 +11,21 @@ integer_kernels.py, the form this CPU computes exactly and fastest:
 The signed form is the stored graph rewritten in memory before its session is made: each MatMulIntegerToFloat's
 weight W_u8 becomes Cast(Cast(W_u8, int32) - 128, int8), and its weight zero point is dropped (0). ONNX Runtime
 folds those constant nodes into an int8 initializer while it optimizes the graph, before its kernels pack the
-weights, so no weight bytes pass through Python and the external data stays where it is. Every value is integer
+weights. The graph is edited with the onnx package, loaded without its external data: the weights stay in the
+bundle's data file, and the session made from the edited bytes reads them there (policy.py). Every value is integer
 and in range, so the products, and so the actions, are bit-identical to the unsigned form's where both are exact.
 """
 
 from __future__ import annotations
 
+import io
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from kinrt_edge.core.errors import ConfigError
+from kinrt_edge.core.errors import BundleError, ConfigError
 from kinrt_edge.runtime import integer_kernels
-from kinrt_edge.runtime import onnx_wire as w
 
 UNSIGNED, SIGNED = "unsigned", "signed"
 FORMS = {UNSIGNED: integer_kernels.UNSIGNED_PRODUCT, SIGNED: integer_kernels.SIGNED_PRODUCT}
@@ -79,66 +80,68 @@ def pick(method: str | None, forced: str | None = None, probe: dict | None = Non
     return choose(integer_kernels.probe() if probe is None else probe, forced)
 
 
-def signed_weights(model: bytes) -> tuple[bytes, int]:
-    """A serialized ModelProto with each u8 x u8 MatMulIntegerToFloat (weights u8 with zero point 128) made u8 x s8
-    (see the module doc): (the new model, how many products changed). A graph without such products comes back as is."""
-    fields = w.parse(model)
-    at = next((i for i, (n, _, _) in enumerate(fields) if n == w.MODEL_GRAPH), None)
-    if at is None:
-        return model, 0
-    graph = w.parse(fields[at][2])
-    tensors = {}
-    for n, _, v in graph:
-        if n == w.GRAPH_INITIALIZER:
-            t = w.parse(v)
-            tensors[bytes(w.first(t, w.TENSOR_NAME, b"")).decode()] = t
-    names = {*tensors, *(o for n, _, v in graph if n == w.GRAPH_NODE for o in w.strings(w.parse(v), w.NODE_OUTPUT))}
+def signed_weights(source: bytes | str | os.PathLike) -> tuple[bytes | None, int]:
+    """An ONNX model (its bytes, or its file: the external data is neither read nor needed) with each u8 x u8
+    MatMulIntegerToFloat (weights u8 with zero point 128) made u8 x s8 (see the module doc): (the new model serialized,
+    how many products changed); (None, 0) for a graph without such products."""
+    import onnx  # only int8-tokens bundles on a CPU that picks the signed form get here: the rest never import it
+    from google.protobuf.message import DecodeError
+    from onnx import TensorProto, helper, numpy_helper
+    from onnx.external_data_helper import uses_external_data
 
-    def unsigned_weight(name: str) -> bool:
-        return name in tensors and w.first(tensors[name], w.TENSOR_DATA_TYPE) == w.UINT8
+    try:
+        model = onnx.load(io.BytesIO(source) if isinstance(source, bytes) else source, load_external_data=False)
+    except DecodeError as err:
+        raise BundleError(f"not an ONNX model ({err})") from None
+    graph = model.graph
+    tensors = {t.name: t for t in graph.initializer}
+    names = {*tensors, *(o for node in graph.node for o in node.output)}
+
+    def unique(name: str) -> str:
+        while name in names:
+            name += "_"
+        names.add(name)
+        return name
 
     def zero_point_128(name: str) -> bool:
-        values = w.tensor_array(tensors[name]) if name in tensors else None
-        return values is not None and values.dtype == np.uint8 and values.size > 0 and bool((values == ZERO_POINT).all())
+        t = tensors.get(name)  # an inline u8 zero point (int8-tokens' is a scalar); external ones are left alone
+        if t is None or t.data_type != TensorProto.UINT8 or uses_external_data(t):
+            return False
+        values = numpy_helper.to_array(t)
+        return values.size > 0 and bool((values == ZERO_POINT).all())
 
-    offset = "kernel_forms.zero_point_i32"
-    while offset in names:
-        offset += "_"
+    offset = unique("kernel_forms.zero_point_i32")
     converted: dict[str, str] = {}  # u8 weight -> its int8 value's name
-    new_nodes, out, changed = [], [], 0
-    for n, wire, v in graph:
-        node = w.parse(v) if n == w.GRAPH_NODE else None
-        if (
-            node is None
-            or w.first(node, w.NODE_OP_TYPE) != b"MatMulIntegerToFloat"
-            or bytes(w.first(node, w.NODE_DOMAIN, b"")) != b"com.microsoft"
-        ):
-            out.append((n, wire, v))
+    new_nodes, changed = [], 0
+    for node in graph.node:
+        if node.op_type != "MatMulIntegerToFloat" or node.domain != "com.microsoft":
             continue
-        inputs = w.strings(node, w.NODE_INPUT)
-        if len(inputs) < 6 or not unsigned_weight(inputs[1]) or not zero_point_128(inputs[5]):
-            out.append((n, wire, v))
+        inputs = list(node.input)
+        if (
+            len(inputs) < 6
+            or inputs[1] not in tensors
+            or tensors[inputs[1]].data_type != TensorProto.UINT8
+            or not zero_point_128(inputs[5])
+        ):
             continue
         weight = inputs[1]
         if weight not in converted:
-            s8 = f"{weight}.s8"
-            while s8 in names:
-                s8 += "_"
-            names.add(s8)
-            converted[weight] = s8
+            s8 = converted[weight] = unique(f"{weight}.s8")
             new_nodes += [
-                w.node("Cast", [weight], [f"{s8}.i32"], to=w.INT32),
-                w.node("Sub", [f"{s8}.i32", offset], [f"{s8}.centred"]),
-                w.node("Cast", [f"{s8}.centred"], [s8], to=w.INT8),
+                helper.make_node("Cast", [weight], [f"{s8}.i32"], to=TensorProto.INT32),
+                helper.make_node("Sub", [f"{s8}.i32", offset], [f"{s8}.centred"]),
+                helper.make_node("Cast", [f"{s8}.centred"], [s8], to=TensorProto.INT8),
             ]
         # B becomes the int8 weight; its zero point is dropped (0), or left empty when a bias follows
         inputs = [*inputs[:1], converted[weight], *inputs[2:5], *([""] + inputs[6:] if len(inputs) > 6 else [])]
-        rest = [f for f in node if f[0] != w.NODE_INPUT]
-        out.append(w.message(w.GRAPH_NODE, [*(w.text(w.NODE_INPUT, i) for i in inputs), *rest]))
+        del node.input[:]
+        node.input.extend(inputs)
         changed += 1
     if not changed:
-        return model, 0
+        return None, 0
     # the new nodes first (they read initializers only: a topological order still), then the graph as it was
-    graph = [*new_nodes, *out, w.tensor(offset, np.array(ZERO_POINT, np.int32))]
-    fields[at] = w.message(w.MODEL_GRAPH, graph)
-    return w.encode(fields), changed
+    nodes = [*new_nodes, *graph.node]
+    del graph.node[:]
+    graph.node.extend(nodes)
+    graph.initializer.append(numpy_helper.from_array(np.array(ZERO_POINT, np.int32), offset))
+    return model.SerializeToString(), changed

@@ -208,7 +208,7 @@ class Policy:
         model: str | bytes = str(path)
         if self.integer_form is not None and self.integer_form.form == kernel_forms.SIGNED:
             try:
-                rewritten, changed = kernel_forms.signed_weights(path.read_bytes())
+                rewritten, changed = kernel_forms.signed_weights(path)
             except BundleError as err:
                 raise BundleError(f"{path}: {err}; re-export the bundle") from None
             if changed:
