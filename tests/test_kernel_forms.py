@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import platform
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import onnx
@@ -214,3 +217,23 @@ def test_check_prints_the_form_and_the_manifest_names_the_method(tokens_bundle, 
     assert not {"form", "integer_form", "kernel_form"} & set(manifest) and "u8 x s8" not in json.dumps(manifest)
     fp32 = CliRunner().invoke(app, ["check", str(tiny_bundle), "--threads", "1"])
     assert fp32.exit_code == 0 and "integer products" not in fp32.output
+
+
+def test_an_fp32_bundle_loads_and_runs_without_importing_onnx(tiny_bundle):
+    """onnx is imported by the int8-tokens rewrite and probe only: an fp32 bundle's load and check never import it."""
+    script = textwrap.dedent(f"""
+        import sys
+        import numpy as np
+        from kinrt_edge.runtime.policy import Policy
+        from kinrt_edge.cli import app
+        policy = Policy.load({str(tiny_bundle)!r})
+        policy.infer({{"base_0_rgb": np.full((48, 64, 3), 128, np.uint8)}}, "press button", np.zeros(14, np.float32), seed=0)
+        try:
+            app(["check", {str(tiny_bundle)!r}, "--threads", "1"])
+        except SystemExit as e:
+            assert not e.code, e.code
+        print("onnx imported:", sorted(m for m in sys.modules if m == "onnx" or m.startswith("onnx.")))
+    """)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "onnx imported: []" in result.stdout, result.stdout
