@@ -113,7 +113,7 @@ def cluster(
     from export import clustering
     from kinrt_edge.core.outputs import check_output
     from kinrt_edge.data.archetypes import save_labels
-    from kinrt_edge.data.sources import open_dataset
+    from kinrt_edge.data.dataset_sources import open_dataset
 
     dataset = open_dataset(data, keys=lerobot_keys(lerobot_camera, lerobot_state, lerobot_action, units))
     check_output(output, "a labels file", clustering.is_labels_file, force, command="kinrt-edge cluster")  # before the fit
@@ -356,7 +356,7 @@ def _export_tokenizer(checkpoint: Path, tokenizer: Optional[Path], checkpoint_to
 def _read_checkpoint(checkpoint: Path, tokenizer: Optional[Path], **options):
     """A KinRT checkpoint stays a path (the exporter reads it); an openpi / LeRobot / JAX one is read here (``options``:
     asset_id, action_mode, vit_heads) and needs the SentencePiece tokenizer it prompts with."""
-    from export import sources
+    from export import checkpoint_sources as sources
 
     source = sources.detect(checkpoint)
     console.print(f"{checkpoint}: {source.kind.value}")

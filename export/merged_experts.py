@@ -5,7 +5,7 @@ FFN half and the time constants are the same tensors (``experts_shared.data``). 
 folds and prepacks its own copy of those shared tensors, so N sessions cost ~N times their memory; the merged
 graph is one session that keeps them once (BENCHMARKS.md: peak RSS of all experts against one).
 
-Its form (the "loop" form of ``export/studies/merged_experts.py``, which measures the others): a flat chain
+Its form (the "loop" form of ``studies/optimizations/merged_experts_study.py``, which measures the others): a flat chain
 r_k = If(expert == k, expert k's whole T-step body, r_{k-1}), every branch one graph deep (ORT 1.32 prepacks only a
 nested chain's first branch), and every subexpression of the weights alone hoisted to the main graph so ORT folds
 it once, the shared ones once for all experts. The graph reads the bundle's data files where they are: it adds a

@@ -42,8 +42,8 @@ from kinrt_edge.core.text import shorten
 from kinrt_edge.core.transforms import NormStats, ObservationTransform, StateMode, relative_to_state, scale_images
 from kinrt_edge.data.archetypes import load_labels
 from kinrt_edge.data.dataset import DemoDataset, action_chunks
+from kinrt_edge.data.dataset_sources import open_dataset
 from kinrt_edge.data.lerobot_format import LeRobotKeys
-from kinrt_edge.data.sources import open_dataset
 
 
 @dataclass

@@ -449,9 +449,9 @@ def bench_cmd(
     """Side-by-side CPU latency of torch eager, ONNX Runtime fp32 and int8: stages, peak, RSS, fidelity."""
     import tempfile
 
+    from kinrt_edge.bench import backend_sources as bench_sources
     from kinrt_edge.bench import report as bench_report
     from kinrt_edge.bench import runner
-    from kinrt_edge.bench import sources as bench_sources
     from kinrt_edge.core.fsio import write_json
 
     if json_out:

@@ -187,7 +187,7 @@ def onnx_matmul_flops(path) -> int:
 
 
 def test_bundle_chunk_times_a_bundle_as_the_robot_runs_it(tiny_bundle, capsys):
-    from kinrt_edge.bench.bundle_chunk import main
+    from studies.bundle_chunk import main
 
     report = main([str(tiny_bundle), "--experts", "1", "--chunks", "2", "--threads", "1"])
     assert len(report["chunks_ms"]) == 2 and all(c["total"] > 0 for c in report["chunks_ms"])

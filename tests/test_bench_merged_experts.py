@@ -1,4 +1,4 @@
-"""`python -m kinrt_edge.bench.merged_experts`: RSS of the three ways to load the experts, each in a fresh process, and
+"""`python -m studies expert_loading`: RSS of the three ways to load the experts, each in a fresh process, and
 every expert's chunk time in its own session against the merged one."""
 
 from __future__ import annotations

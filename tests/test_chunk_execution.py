@@ -16,8 +16,8 @@ from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.robot.run import RobotRunOptions
 from kinrt_edge.runtime.chunk_execution import ChunkExecution
-from kinrt_edge.sim import delay_study, paired_gate
 from kinrt_edge.sim.run import SimRunOptions
+from studies import delay_study, paired_gate
 
 FIELDS = [f.name for f in dataclasses.fields(ChunkExecution)]
 runner = CliRunner()

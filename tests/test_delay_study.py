@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from kinrt_edge.sim.delay_study import Cell, cells, main
+from studies.delay_study import Cell, cells, main
 
 BEFORE_RTC = Path(__file__).parent / "fixtures" / "bundle_before_rtc" / "bundle"
 

@@ -29,8 +29,8 @@ from test_lerobot_dataset import DIY_CAMERAS, assert_same_episodes, synthetic_ep
 
 from kinrt_edge.core.joints import CAMERA_NAMES
 from kinrt_edge.data.dataset import DatasetMeta
+from kinrt_edge.data.dataset_sources import open_dataset
 from kinrt_edge.data.lerobot_writer import LeRobotWriter
-from kinrt_edge.data.sources import open_dataset
 
 ORACLE = Path(__file__).parent / "fixtures" / "lerobot_oracle.py"
 PACKAGE = "lerobot-dataset==0.4.4"

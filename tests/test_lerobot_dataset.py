@@ -15,9 +15,9 @@ from typer.testing import CliRunner
 from kinrt_edge.cli import app
 from kinrt_edge.core.joints import CAMERA_NAMES, DELTA_MASK, GRIPPER_INDICES
 from kinrt_edge.data.dataset import DatasetError, DatasetMeta, Episode
+from kinrt_edge.data.dataset_sources import open_dataset
 from kinrt_edge.data.lerobot_format import LeRobotKeys
 from kinrt_edge.data.lerobot_writer import LeRobotWriter
-from kinrt_edge.data.sources import open_dataset
 from kinrt_edge.data.video import video_info, write_video
 
 DIY_CAMERAS = ("observation.images.cam_high", "observation.images.cam_left_wrist", "observation.images.cam_right_wrist")

@@ -18,7 +18,7 @@ from test_lerobot_dataset import synthetic_episodes, write_v21
 
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.data.dataset import DatasetError
-from kinrt_edge.data.sources import open_dataset
+from kinrt_edge.data.dataset_sources import open_dataset
 
 EPISODE0 = Path("data/chunk-000/episode_000000.parquet")
 CAM = "observation.images.cam_high"

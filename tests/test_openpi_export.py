@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from export.sources import SourceKind, detect
+from export.checkpoint_sources import SourceKind, detect
 from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ExportError
 from kinrt_edge.core.graph_io import PREFIX_OUTPUTS, expert_feed

@@ -1,4 +1,4 @@
-"""The closed-loop gate (`python -m kinrt_edge.sim.paired_gate`): McNemar's exact test on episodes paired by seed,
+"""The closed-loop gate (`python -m studies paired_gate`): McNemar's exact test on episodes paired by seed,
 and a real run of two bundles in the sim through spawned workers."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import shutil
 
 import pytest
 
-from kinrt_edge.sim.paired_gate import ALPHA, main, mcnemar_exact, pair
+from studies.paired_gate import ALPHA, main, mcnemar_exact, pair
 
 
 @pytest.mark.parametrize(

@@ -12,10 +12,10 @@ import pytest
 from typer.testing import CliRunner
 
 from export.quantize import ACCURACY_LEVEL, WEIGHT_BITS, prepare_for_quantization, quantize_bundle
-from kinrt_edge.bench.sources import classify
+from kinrt_edge.bench.backend_sources import classify
 from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ConfigError, ExportError
-from kinrt_edge.data.sources import open_dataset
+from kinrt_edge.data.dataset_sources import open_dataset
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import Policy
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from kinrt_edge.bench.rtc_offline import main, study
+from studies.rtc_offline import main, study
 
 
 def test_committing_the_recorded_actions_changes_the_free_ones_and_d0_is_the_plain_chunk(tiny_bundle, held_out_demos):

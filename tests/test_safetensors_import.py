@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from export import openpi_checkpoint, safetensors_checkpoint
+from export.checkpoint_sources import SourceKind, detect
 from export.openpi_checkpoint import OpenpiImportError
-from export.sources import SourceKind, detect
 from kinrt_edge.core.transforms import NormStats
 
 FIXTURES = Path(__file__).parent / "fixtures" / "openpi"
@@ -207,7 +207,7 @@ def test_a_pi0_tensor_of_the_wrong_shape_is_named():
 def test_a_lerobot_pi0_folder_exports_to_a_bundle_that_acts_as_openpi(tmp_path, sp_model):
     """LeRobot's pi0 reads the state through state_proj, zero-padded to max_state_dim (32): not in the prompt, which is
     openpi's pi0 form; the bundle's graphs give openpi's actions, and its runtime unnormalizes as LeRobot's postprocessor."""
-    from export import sources
+    from export import checkpoint_sources as sources
     from export.exporter import export_bundle
     from kinrt_edge.core.graph_io import PREFIX_OUTPUTS, expert_feed
     from kinrt_edge.runtime.policy import Policy

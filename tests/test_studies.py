@@ -1,4 +1,4 @@
-"""The bench studies (`python -m export.studies`) on the tiny bundle: each runs, returns its documented keys,
+"""The bench studies (`python -m studies optimizations`) on the tiny bundle: each runs, returns its documented keys,
 its quotients are its p50 ratios, and the forms that must compute the same actions do. No timing verdicts:
 which variant is faster depends on the machine."""
 
@@ -11,13 +11,13 @@ from pathlib import Path
 
 import pytest
 
-import export.studies as studies
-from export.studies import STUDIES, run_studies
-from export.studies.__main__ import main
-from export.studies.profile import TOP_OPS
-from export.studies.sharing import SHARING_VARIANTS
+import studies.optimizations as studies
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.runtime.bundle import load_bundle
+from studies.optimizations import STUDIES, run_studies
+from studies.optimizations.__main__ import main
+from studies.optimizations.profile import TOP_OPS
+from studies.optimizations.sharing import SHARING_VARIANTS
 
 REPO = Path(__file__).resolve().parent.parent
 ROUNDS = 2
@@ -213,7 +213,7 @@ def test_cli_only_runs_the_named_studies_in_order(tiny_bundle, tmp_path, capsys)
 def test_cli_as_a_module(tiny_bundle, tmp_path):
     """The documented command, as BENCHMARKS.md runs it."""
     out = tmp_path / "out.json"
-    cmd = [sys.executable, "-m", "export.studies", str(tiny_bundle), "--only", "threads", "--rounds", "1", "--json", str(out)]
+    cmd = [sys.executable, "-m", "studies.optimizations", str(tiny_bundle), "--only", "threads", "--rounds", "1", "--json", str(out)]
     done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout).keys() == {"threads"}  # each study's result is printed as it finishes

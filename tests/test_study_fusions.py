@@ -1,4 +1,4 @@
-"""The kernel-fusion study (`python -m export.studies BUNDLE --only fusions`) on the tiny bundle exported unfused
+"""The kernel-fusion study (`python -m studies optimizations BUNDLE --only fusions`) on the tiny bundle exported unfused
 (`--no-fuse`): every variant it times computes the bundle's actions, the rewrites fire once per norm, rotary and attention the graph holds, and a
 near-miss pattern is left alone. No timing verdicts: which variant is faster depends on the machine."""
 
@@ -14,10 +14,10 @@ import pytest
 from onnx import TensorProto, helper
 from onnx_ir.passes import common as common_passes
 
-from export.studies import OPT_IN, STUDIES, check_names, run_studies
-from export.studies.__main__ import print_result
-from export.studies.fusions import PARITY_TOLERANCE, REWRITES, fuse_rmsnorm
 from kinrt_edge.runtime.bundle import load_bundle
+from studies.optimizations import OPT_IN, STUDIES, check_names, run_studies
+from studies.optimizations.__main__ import print_result
+from studies.optimizations.fusions_study import PARITY_TOLERANCE, REWRITES, fuse_rmsnorm
 
 THREADS = 2
 

@@ -1,4 +1,4 @@
-"""The one-session-for-all-experts study (`python -m export.studies BUNDLE --only merged_experts`) on the tiny bundle exported `--no-fuse`:
+"""The one-session-for-all-experts study (`python -m studies optimizations BUNDLE --only merged_experts`) on the tiny bundle exported `--no-fuse`:
 every merged form computes each expert graph's actions for its expert index, and the report holds the RSS and
 latency figures BENCHMARKS.md quotes. No timing or memory verdicts: they depend on the machine and the widths."""
 
@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import pytest
 
-from export.studies import OPT_IN, STUDIES, run_studies
-from export.studies.merged_experts import MERGED_FORMS, NO_PREPACK, PARITY_TOLERANCE, build_merged, variants
 from kinrt_edge.runtime.bundle import load_bundle
+from studies.optimizations import OPT_IN, STUDIES, run_studies
+from studies.optimizations.merged_experts_study import MERGED_FORMS, NO_PREPACK, PARITY_TOLERANCE, build_merged, variants
 
 THREADS = 2
 ROUNDS = 2

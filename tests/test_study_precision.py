@@ -1,4 +1,4 @@
-"""`python -m export.studies.precision`: int8 variants compared with fp32 on synthetic observations and on real frames."""
+"""`python -m studies precision`: int8 variants compared with fp32 on synthetic observations and on real frames."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import export.quantize as quantize
-from export.studies.precision import main, study_precision
+from studies.optimizations.precision import main, study_precision
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_command_writes_the_report_and_refuses_unknown_variants(tiny_bundle, hel
 
 
 def test_speed_study_times_fp32_and_each_variant_in_one_run(tiny_bundle, tmp_path, capsys):
-    from export.studies.precision_speed import main as speed_main
+    from studies.optimizations.precision_speed import main as speed_main
 
     out = tmp_path / "speed.json"
     speed_main([str(tiny_bundle), "--variants", "int8,int8-blocks", "--rounds", "2", "--json", str(out)])

@@ -1,6 +1,6 @@
 """`kinrt-edge bench`: torch eager vs ONNX Runtime fp32 vs int8 on the same weights, inputs and threads.
 
-sources.py       checkpoint / bundles per backend (exports and quantizes what is missing)
+backend_sources.py checkpoint / bundles per backend (exports and quantizes what is missing)
 observations.py  seeded camera-like observations, the same for every backend
 runner.py        the interleaved run and the report dict
 torch_variants.py torch under each thread policy (passive, default, single), one worker process each

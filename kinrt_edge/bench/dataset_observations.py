@@ -15,7 +15,7 @@ from kinrt_edge.bench.observations import Observation
 from kinrt_edge.core import tasks
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.data.dataset import DemoFrame
-from kinrt_edge.data.sources import open_dataset
+from kinrt_edge.data.dataset_sources import open_dataset
 
 
 def dataset_frames(root: str | os.PathLike, manifest, count: int, seed: int = 0) -> list[tuple[Observation, DemoFrame]]:

@@ -14,7 +14,7 @@ from kinrt_edge.core.api_key import API_KEY_ENV, check_api_key
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.policy import Policy
-from kinrt_edge.serving.runner import serve_forever
+from kinrt_edge.serving.server_loop import serve_forever
 from kinrt_edge.serving.service import PolicyService
 from kinrt_edge.serving.tcp_server import TcpPolicyServer
 from kinrt_edge.serving.websocket_server import DEFAULT_MAX_MESSAGE_BYTES, WebsocketPolicyServer

@@ -21,7 +21,7 @@ from rich.table import Table
 from kinrt_edge.core import tasks as task_names
 from kinrt_edge.core.fsio import write_json
 from kinrt_edge.data.archetypes import load_labels
-from kinrt_edge.data.sources import open_dataset
+from kinrt_edge.data.dataset_sources import open_dataset
 from kinrt_edge.plugins import training_side
 from kinrt_edge.runtime.bundle import load_bundle, resolve_bundle
 from kinrt_edge.runtime.policy import Policy

@@ -16,8 +16,8 @@ from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.robot.control_rate import resolve_control_hz
 from kinrt_edge.runtime.policy import Policy
-from kinrt_edge.serving.runner import BackgroundServer
 from kinrt_edge.serving.serve import ServeOptions, make_server
+from kinrt_edge.serving.server_loop import BackgroundServer
 
 runner = CliRunner()
 SHIPPED = resources.files("firmware_bridge").joinpath("motors.toml").read_text()  # the default table: 20 Hz

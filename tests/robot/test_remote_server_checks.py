@@ -18,8 +18,8 @@ from kinrt_edge.robot.can_robot import CanRobot
 from kinrt_edge.robot.run import RobotRunOptions, run_robot
 from kinrt_edge.runtime.chunk_execution import ChunkExecution
 from kinrt_edge.runtime.policy import Policy
-from kinrt_edge.serving.runner import BackgroundServer
 from kinrt_edge.serving.serve import ServeOptions, make_server
+from kinrt_edge.serving.server_loop import BackgroundServer
 
 SWAPPED = [JOINT_NAMES[1], JOINT_NAMES[0], *JOINT_NAMES[2:]]
 

@@ -6,8 +6,8 @@ import contextlib
 
 import numpy as np
 
-from kinrt_edge.serving.runner import BackgroundServer
 from kinrt_edge.serving.serve import ServeOptions, make_server
+from kinrt_edge.serving.server_loop import BackgroundServer
 
 
 @contextlib.contextmanager

@@ -1,6 +1,6 @@
 """Bombs sent to `kinrt-edge serve` on the loopback (issue 29): each is refused by its header, shape or size before
 anything is decoded, with one error reply; its connection and the server go on, and a request being checked delays no
-other client. The bombs are the benchmark's (kinrt_edge/serving/bomb_bench.py)."""
+other client. The bombs are the benchmark's (studies/bomb_bench.py)."""
 
 from __future__ import annotations
 
@@ -20,10 +20,10 @@ from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.runtime.msgpack_numpy import packb
 from kinrt_edge.serving import service as service_module
 from kinrt_edge.serving import tcp_server, websocket_server
-from kinrt_edge.serving.bomb_bench import CLIENTS, good_obs, jpeg_bomb, openpi_bombs, png_bomb, tcp_bombs
 from kinrt_edge.serving.diyrobot_wire import HEADER, frame
 from kinrt_edge.serving.image_header import image_size
 from kinrt_edge.serving.json_bounds import LONG_STRING, MAX_JSON_DEPTH, check_json_bounds, loads_bounded
+from studies.bomb_bench import CLIENTS, good_obs, jpeg_bomb, openpi_bombs, png_bomb, tcp_bombs
 
 TCP_REFUSALS = {
     "PNG 20000x20000": "a 20000x20000 image file; each side must be 1 to 4096 (refused before decoding)",
@@ -190,7 +190,7 @@ def _decoded(array: dict) -> np.ndarray:
 
 def test_the_bomb_bench_runs_split_across_cores_and_gives_the_cores_back(tiny_bundle):
     """The benchmark at tiny size: every bomb refused, every probe reply right, this process's CPUs as they were."""
-    from kinrt_edge.serving.bomb_bench import run
+    from studies.bomb_bench import run
 
     before = os.sched_getaffinity(0)
     report = run(tiny_bundle, ("diyrobot-tcp", "openpi"), requests=3, threads=1, split_cores=len(before) >= 2)

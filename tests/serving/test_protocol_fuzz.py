@@ -16,8 +16,8 @@ from hypothesis import strategies as st
 from serving_helpers import serving
 
 from kinrt_edge.runtime.msgpack_numpy import packb
-from kinrt_edge.serving.bomb_bench import CLIENTS, good_obs, jpeg_bomb, png_bomb
 from kinrt_edge.serving.diyrobot_wire import HEADER, encode_array
+from studies.bomb_bench import CLIENTS, good_obs, jpeg_bomb, png_bomb
 
 # The well-behaved client's websocket pings draw their payloads from `random` in its own thread, while hypothesis draws.
 pytestmark = pytest.mark.filterwarnings("ignore:Do not use the `random` module inside strategies")

@@ -29,8 +29,8 @@ def test_remote_inference_is_the_local_one_with_the_round_trip_timed(tiny_policy
 
 def test_a_server_without_metadata_needs_the_bundle(tiny_policy, tiny_bundle):
     from kinrt_edge.core.manifest import read_manifest
-    from kinrt_edge.serving.runner import BackgroundServer
     from kinrt_edge.serving.serve import ServeOptions, make_server
+    from kinrt_edge.serving.server_loop import BackgroundServer
 
     server = make_server(tiny_policy, ServeOptions(host="127.0.0.1", port=0))
     server.service.metadata = {}

@@ -1,6 +1,6 @@
 """A bundle's chunk as the robot runs it, with nothing else: load time, per-stage milliseconds, resident memory.
 
-    python -m kinrt_edge.bench.bundle_chunk BUNDLE [--experts 0] [--chunks 3] [--threads 2]
+    python -m studies bundle_chunk BUNDLE [--experts 0] [--chunks 3] [--threads 2]
 
 For bundles too large for `kinrt-edge bench` (which runs torch beside ONNX Runtime): a full-size KinRT bundle
 (BENCHMARKS.md, "Full size"). Camera frames are 640x480 (the DIYRobot's), the state random within its statistics.

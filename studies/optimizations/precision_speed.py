@@ -1,12 +1,12 @@
 """What each precision variant costs: `Policy.infer` end to end of the fp32 bundle and its variants, timed in turns.
 
-    python -m export.studies.precision_speed BUNDLE [--variants int8,int8-weights,...] [--threads 1] [--rounds 25] [--json out.json]
+    python -m studies precision_speed BUNDLE [--variants int8,int8-weights,...] [--threads 1] [--rounds 25] [--json out.json]
 
-One process makes every variant (`export.studies.precision.make_variant`: the exporter's quantizer with the gate off,
+One process makes every variant (`studies.optimizations.precision.make_variant`: the exporter's quantizer with the gate off,
 the study's patches for the variants it adds) into a temporary folder, loads them all beside the fp32 bundle and
-times one seeded observation through each in turns (`export.studies.timing.interleaved`, one warm-up call each), so
+times one seeded observation through each in turns (`studies.optimizations.timing.interleaved`, one warm-up call each), so
 a busy machine slows them alike: read the ratios to fp32, not the milliseconds. The fidelity of the same variants is
-`python -m export.studies.precision`'s. Variants calibrated on frames (static) are left out: making them takes a
+`python -m studies precision`'s. Variants calibrated on frames (static) are left out: making them takes a
 demonstration set.
 """
 
@@ -20,11 +20,11 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from export.studies.precision import VARIANTS, make_variant, variant_names
-from export.studies.timing import interleaved
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.core.fsio import write_json
 from kinrt_edge.runtime.policy import Policy
+from studies.optimizations.precision import VARIANTS, make_variant, variant_names
+from studies.optimizations.timing import interleaved
 
 TIMED = [name for name, (_, kind, _) in VARIANTS.items() if kind not in ("MinMax", "Percentile")]
 DEFAULT_VARIANTS = ("int8", "int8-weights", "int8-blocks", "int4-blocks")
@@ -65,7 +65,7 @@ def table(report: dict) -> Table:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m export.studies.precision_speed", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m studies precision_speed", description=__doc__.splitlines()[0])
     parser.add_argument("bundle", type=Path)
     parser.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"comma-separated, among {', '.join(TIMED)}")
     parser.add_argument("--threads", type=int, default=1)

@@ -1,6 +1,6 @@
 """Expert sessions sharing the bundle's common weights (add_initializer) vs not: peak RSS and speed.
 
-Peak RSS needs a fresh process per variant: `study_sharing` runs `python -m export.studies BUNDLE --rss VARIANT ...`,
+Peak RSS needs a fresh process per variant: `study_sharing` runs `python -m studies optimizations BUNDLE --rss VARIANT ...`,
 which calls `rss_probe` and prints its result as the last stdout line.
 """
 
@@ -18,13 +18,13 @@ import onnx
 import onnxruntime as ort
 
 from export.quantize import prepare_for_quantization
-from export.studies.timing import Inputs, interleaved, open_session
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.bench.probe import peak_rss_mb
 from kinrt_edge.core.graph_io import PREFIX_OUTPUTS, expert_feed
 from kinrt_edge.core.manifest import Manifest
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import session_options
+from studies.optimizations.timing import Inputs, interleaved, open_session
 
 SHARING_VARIANTS = ("default", "shared", "shared+no-prepack", "separate+shared", "separate+shared+no-prepack")
 EXPERT_COUNTS = ("one", "all")
@@ -53,7 +53,7 @@ def study_sharing(bundle: Path, threads: int, rounds: int, **_) -> dict:
                 cmd = [
                     sys.executable,
                     "-m",
-                    "export.studies",
+                    "studies.optimizations",
                     str(bundle),
                     "--rss",
                     variant,

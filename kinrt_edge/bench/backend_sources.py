@@ -29,7 +29,7 @@ def classify(paths: list[Path]) -> dict[str, Path]:
             if quantization not in (None, "int8"):
                 raise ConfigError(
                     f"{path} is quantized as {quantization}; bench compares torch, fp32 and dynamic int8: pass the fp32 bundle, "
-                    f"and time the {quantization} one with python -m kinrt_edge.bench.bundle_chunk"
+                    f"and time the {quantization} one with python -m studies bundle_chunk"
                 )
             kind = "int8" if quantization == "int8" else "fp32"
         elif path.is_file():

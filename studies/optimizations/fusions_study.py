@@ -33,8 +33,8 @@ import onnxruntime as ort
 from onnx_ir.passes import common as common_passes
 
 from export.fusions import constant, fold_small, fuse_attention, fuse_rmsnorm, fuse_rotary, initializer
-from export.studies.timing import Inputs, interleaved
 from kinrt_edge.runtime.policy import session_options
+from studies.optimizations.timing import Inputs, interleaved
 
 PARITY_TOLERANCE = 1e-4  # the exporter's fp32 tolerance: a variant over it is reported under rejected, not timed
 ORT_MODEL_TYPES = ("gpt2", "bert", "phi", "qwen3")

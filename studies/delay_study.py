@@ -1,6 +1,6 @@
 """Success against inference delay: how each way of switching chunks holds up as the policy gets slower.
 
-    python -m kinrt_edge.sim.delay_study --plain BUNDLE [--rtc BUNDLE] --episodes 20 --seed 10000 \\
+    python -m studies delay_study --plain BUNDLE [--rtc BUNDLE] --episodes 20 --seed 10000 \\
         --delays 0,5,10,20 --chunks 10,25 --jobs 2 --json delay.json --plot delay.png [--data data/demos]
 
 Every cell runs the same held-out seeds in the unpaced sim, where the delay d (ticks between an

@@ -1,6 +1,6 @@
 """How long one bridge cycle takes on the virtual DIYRobot: 14 O3s over two AT adapters (pty cables, real bytes).
 
-    python -m firmware_bridge.cycle_bench [--cycles 100] [--table firmware_bridge/diyrobot.toml]
+    python -m studies cycle_bench [--cycles 100] [--table firmware_bridge/diyrobot.toml]
 
 Each cycle sends one MIT frame per motor and waits for every reply. The AT adapter paces its own frames
 (3 ms apart), so the floor is 7 motors x 3 ms = 21 ms when the two arms' frames alternate. Figures for
@@ -38,11 +38,11 @@ def measure(table: MotorTable, cycles: int) -> np.ndarray:
         robot.stop()
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=100)
     parser.add_argument("--table", default=None, help="motor table (default: the shipped diyrobot.toml)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     path = args.table or str(resources.files("firmware_bridge").joinpath("diyrobot.toml"))
     text = open(path).read()
     # The virtual motors' zeros are the table's, so no calibration is needed; back-to-back cycles need a

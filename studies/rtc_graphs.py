@@ -1,6 +1,6 @@
 """What real-time chunking costs inside the expert graph: one expert's denoising, side by side, per bundle and delay.
 
-    python -m kinrt_edge.bench.rtc_graphs PLAIN RTC [LEGACY] [--delays 0,10] [--iters 200] [--threads 1]
+    python -m studies rtc_graphs PLAIN RTC [LEGACY] [--delays 0,10] [--iters 200] [--threads 1]
 
 Every bundle's expert 0 is run on the same prefix K/V (computed once by the first bundle's prefix graph: the
 bundles must share widths), in an order shuffled each round so drift on a shared machine hits all of them alike.

@@ -1,7 +1,7 @@
 """What serving costs: round trip of ``kinrt-edge serve`` on the loopback, one and four clients at once, beside the
 in-process ``Policy.infer`` of the same bundle in the same run.
 
-    python -m kinrt_edge.serving.latency_bench [--bundle DIR] [--requests 40] [--threads 2] [--json out.json]
+    python -m studies latency_bench [--bundle DIR] [--requests 40] [--threads 2] [--json out.json]
 
 The server runs in this process (its own event loop thread and inference worker, as ``serve`` runs them); each client
 is a ``RemotePolicy`` (the robot's side) on its own thread. With four clients the requests queue behind one another's
@@ -25,8 +25,8 @@ from kinrt_edge.core.fsio import write_json
 from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.runtime.remote_policy import RemotePolicy
-from kinrt_edge.serving.runner import BackgroundServer
 from kinrt_edge.serving.serve import ServeOptions, make_server
+from kinrt_edge.serving.server_loop import BackgroundServer
 
 WARMUP = 3
 

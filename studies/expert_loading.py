@@ -1,6 +1,6 @@
 """What the merged expert graph (experts.onnx) saves and costs: peak RSS and chunk time, beside one session per expert.
 
-    python -m kinrt_edge.bench.merged_experts BUNDLE [--threads 2] [--rounds 20] [--json out.json]
+    python -m studies expert_loading BUNDLE [--threads 2] [--rounds 20] [--json out.json]
 
 Peak RSS of prefix + expert sessions loaded three ways, each in a fresh process (`probe load --experts`): one expert
 graph; every expert graph, a session each; the merged graph. Then the chunk time of each expert, its own session

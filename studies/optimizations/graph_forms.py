@@ -10,8 +10,8 @@ import onnx
 import onnxruntime as ort
 
 from export.quantize import prepare_for_quantization
-from export.studies.timing import Inputs, interleaved, open_session
 from kinrt_edge.core.graph_io import CACHE_INPUTS
+from studies.optimizations.timing import Inputs, interleaved, open_session
 
 
 def study_ffn(threads: int, rounds: int, inputs: Inputs, **_) -> dict:
@@ -40,7 +40,7 @@ def study_unrolled(threads: int, rounds: int, inputs: Inputs, checkpoint: Path |
     """
     if checkpoint is None:
         return {"skipped": "needs --checkpoint (the per-step graph is exported from the torch policy)"}
-    from export.studies.step_graph import export_step_graph  # imports torch: only this study needs it
+    from studies.optimizations.step_graph import export_step_graph  # imports torch: only this study needs it
 
     m = inputs.policy.manifest
     with tempfile.TemporaryDirectory() as tmp:

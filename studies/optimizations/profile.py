@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from export.studies.timing import Inputs
 from kinrt_edge.runtime.policy import session_options
+from studies.optimizations.timing import Inputs
 
 TOP_OPS = 12
 

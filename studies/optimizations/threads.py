@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from export.studies.timing import Inputs, interleaved, open_session
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.runtime.policy import Policy
+from studies.optimizations.timing import Inputs, interleaved, open_session
 
 
 def study_spinning(bundle: Path, threads: int, rounds: int, **_) -> dict:

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from export.studies.timing import LEVELS, Inputs, interleaved, open_session
 from kinrt_edge.core.graph_io import CACHE_INPUTS, EXPERT_OUTPUTS, PREFIX_OUTPUTS, RTC_INPUTS, expert_feed
 from kinrt_edge.runtime.policy import session_options
+from studies.optimizations.timing import LEVELS, Inputs, interleaved, open_session
 
 
 def study_opt_level(threads: int, rounds: int, inputs: Inputs, **_) -> dict:

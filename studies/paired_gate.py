@@ -1,6 +1,6 @@
 """The closed-loop gate of a quantized bundle: sim success against its fp32 reference on the same seeds, paired.
 
-    python -m kinrt_edge.sim.paired_gate REFERENCE VARIANT --episodes 30 --seed 10000 --jobs 2 [--json gate.json]
+    python -m studies paired_gate REFERENCE VARIANT --episodes 30 --seed 10000 --jobs 2 [--json gate.json]
 
 Both bundles run every task's held-out seeds in the unpaced sim (the same chunk execution, by default the CLI's; one ONNX Runtime
 thread per worker); episode (task, seed) of one is paired with the same episode of the other. Paired binary

@@ -1,6 +1,6 @@
 """The optimizations tried for `kinrt-edge bench`, each measured against its alternative in one process run.
 
-    python -m export.studies BUNDLE [--checkpoint CKPT] [--threads 2] [--rounds 10] [--only NAME,...] [--json out.json]
+    python -m studies optimizations BUNDLE [--checkpoint CKPT] [--threads 2] [--rounds 10] [--only NAME,...] [--json out.json]
 
 Every study times its variants interleaved (A, B, A, B, ...) on the same inputs and reports p50s
 and their quotient; memory studies run each variant in its own subprocess. The studies, by file:
@@ -34,16 +34,16 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from export.studies.fusions import study_fusions
-from export.studies.graph_forms import study_ffn, study_unrolled
-from export.studies.merged_experts import study_merged_experts
-from export.studies.profile import study_profile
-from export.studies.session import study_io_binding, study_opt_level, study_saved_model
-from export.studies.sharing import study_sharing
-from export.studies.threads import study_spinning, study_threads
-from export.studies.timing import Inputs
 from kinrt_edge.bench.runner import machine_info
 from kinrt_edge.core.errors import ConfigError
+from studies.optimizations.fusions_study import study_fusions
+from studies.optimizations.graph_forms import study_ffn, study_unrolled
+from studies.optimizations.merged_experts_study import study_merged_experts
+from studies.optimizations.profile import study_profile
+from studies.optimizations.session import study_io_binding, study_opt_level, study_saved_model
+from studies.optimizations.sharing import study_sharing
+from studies.optimizations.threads import study_spinning, study_threads
+from studies.optimizations.timing import Inputs
 
 # name -> study, in the order a full run takes them. Every study is called with the keyword arguments
 # bundle, threads, rounds, inputs, checkpoint and takes the ones it needs.

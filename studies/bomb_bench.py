@@ -1,7 +1,7 @@
 """What hostile requests cost the other clients of ``kinrt-edge serve``: a well-behaved client's ping and inference
 round trip with two bomb clients sending bombs all the while, against the same client on the idle server.
 
-    python -m kinrt_edge.serving.bomb_bench [--bundle DIR] [--protocol both] [--requests 50] [--threads 2] [--split-cores] [--json out.json]
+    python -m studies bomb_bench [--bundle DIR] [--protocol both] [--requests 50] [--threads 2] [--split-cores] [--json out.json]
 
 The bombs are those of issue 29: a 390 KB PNG that decodes to 20000 x 20000 pixels, a JPEG whose header says as much,
 a 57 MiB list of numbers as ``state``, JSON nested 50,000 deep, 56 MiB of base64 as ``state``, shapes ``[0, 2**70]`` and of 70 dimensions (diyrobot-tcp);
@@ -38,8 +38,8 @@ from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.serving.diyrobot_wire import HEADER, encode_array, frame
-from kinrt_edge.serving.runner import BackgroundServer
 from kinrt_edge.serving.serve import ServeOptions, make_server
+from kinrt_edge.serving.server_loop import BackgroundServer
 
 PROTOCOLS = ("diyrobot-tcp", "openpi")
 PING_TARGET_MS, P99_TARGET_RATIO = 100.0, 2.0

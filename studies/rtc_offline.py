@@ -1,7 +1,7 @@
 """How well a bundle continues committed actions, offline: the demonstrator's own next actions committed, the error of
 the free ones after them, per delay, on held-out recorded frames.
 
-    python -m kinrt_edge.bench.rtc_offline BUNDLE [BUNDLE ...] --data HELDOUT [--frames 256] [--delays 0,5,10,20]
+    python -m studies rtc_offline BUNDLE [BUNDLE ...] --data HELDOUT [--frames 256] [--delays 0,5,10,20]
         [--window 10] [--json out.json]
 
 For each frame (`dataset_frames`: spread over the episodes, the bundle's own prompts, a noise seed each) and each
@@ -11,7 +11,7 @@ there: mean squared error in the model's normalized action space (where every jo
 episode's end left out; beside it, the same stretch of the chunk sampled with nothing committed, since later actions
 are harder to predict whatever is committed. Every bundle sees the same frames and noise, so rows compare models: a prefix-conditioned
 one (training-time RTC) against a plain one whose graphs inpaint. d = 0 is the plain chunk's error. A closed-loop
-figure it is not: the sim's delay study (`python -m kinrt_edge.sim.delay_study`) is that.
+figure it is not: the sim's delay study (`python -m studies delay_study`) is that.
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ def table(report: dict) -> Table:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m kinrt_edge.bench.rtc_offline", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m studies rtc_offline", description=__doc__.splitlines()[0])
     parser.add_argument("bundles", type=Path, nargs="+")
     parser.add_argument("--data", type=Path, required=True, help="a held-out demonstration set")
     parser.add_argument("--frames", type=int, default=256)

@@ -25,7 +25,7 @@ The forms rewrite the expert graphs as traced: run the study on a `kinrt-edge ex
 graphs' folded constants break the split form's Concat lookup; not ported).
 
 Peak RSS needs a fresh process per variant: `study_merged_experts` runs
-`python -m export.studies.merged_experts BUNDLE --graphs DIR --variant V`, which prints `rss_probe`'s result.
+`python -m studies.optimizations.merged_experts_study BUNDLE --graphs DIR --variant V`, which prints `rss_probe`'s result.
 """
 
 from __future__ import annotations
@@ -56,12 +56,12 @@ from export.merged_experts import (
     renamed,
     value_info,
 )
-from export.studies.timing import Inputs, interleaved, open_session
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.bench.probe import peak_rss_mb
 from kinrt_edge.core.graph_io import EXPERT_INDEX_INPUT, PREFIX_OUTPUTS, expert_feed
 from kinrt_edge.runtime.bundle import load_bundle
 from kinrt_edge.runtime.policy import session_options
+from studies.optimizations.timing import Inputs, interleaved, open_session
 
 MERGED_FORMS = ("select", "loop", "site", "split", "site-nested")
 EXPERT_INPUT = EXPERT_INDEX_INPUT
@@ -319,7 +319,7 @@ def study_merged_experts(bundle: Path, threads: int, rounds: int, inputs: Inputs
         parity, spread = _parity(graphs, inputs, threads)
         rss = {}
         for variant in variants():
-            cmd = [sys.executable, "-m", "export.studies.merged_experts", str(bundle), "--graphs", tmp, "--variant", variant]
+            cmd = [sys.executable, "-m", "studies.optimizations.merged_experts_study", str(bundle), "--graphs", tmp, "--variant", variant]
             done = subprocess.run([*cmd, "--threads", str(threads)], capture_output=True, text=True, check=True, cwd=REPO)
             rss[variant] = json.loads(done.stdout.strip().splitlines()[-1])
         speed = _speed(graphs, inputs, threads, rounds, experts=(0, 1))
@@ -340,7 +340,7 @@ def study_merged_experts(bundle: Path, threads: int, rounds: int, inputs: Inputs
 
 def main(argv: list[str] | None = None) -> None:
     """The RSS probe's process (see the module doc)."""
-    parser = argparse.ArgumentParser(prog="python -m export.studies.merged_experts")
+    parser = argparse.ArgumentParser(prog="python -m studies.optimizations.merged_experts_study")
     parser.add_argument("bundle", type=Path)
     parser.add_argument("--graphs", type=Path, required=True)
     parser.add_argument("--variant", choices=variants(), required=True)

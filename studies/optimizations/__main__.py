@@ -1,4 +1,4 @@
-"""`python -m export.studies BUNDLE ...`: run the studies, print each result as it comes, optionally write the report."""
+"""`python -m studies optimizations BUNDLE ...`: run the studies, print each result as it comes, optionally write the report."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import json
 import sys
 from pathlib import Path
 
-import export.studies as studies
-from export.studies import OPT_IN, STUDIES, check_names, run_studies
-from export.studies.sharing import EXPERT_COUNTS, SHARING_VARIANTS, rss_probe
+import studies.optimizations as studies
 from kinrt_edge.core.errors import ConfigError, KinRTError
 from kinrt_edge.core.fsio import write_json
+from studies.optimizations import OPT_IN, STUDIES, check_names, run_studies
+from studies.optimizations.sharing import EXPERT_COUNTS, SHARING_VARIANTS, rss_probe
 
 
 def print_result(name: str, result: dict) -> None:
@@ -20,13 +20,13 @@ def print_result(name: str, result: dict) -> None:
     if name == "fusions":
         from rich.console import Console
 
-        from export.studies.fusions import table
+        from studies.optimizations.fusions_study import table
 
         Console(stderr=True, width=220).print(table(result))
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m export.studies", description=studies.__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m studies optimizations", description=studies.__doc__.splitlines()[0])
     parser.add_argument("bundle", type=Path)
     parser.add_argument("--checkpoint", type=Path, help="the bundle's checkpoint (the unrolled study needs it)")
     parser.add_argument("--threads", type=int, default=2)
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> None:
         help=f"comma-separated studies among {', '.join([*STUDIES, *OPT_IN])} (default: all but {', '.join(OPT_IN)})",
     )
     parser.add_argument("--json", type=Path, help="write the whole report here")
-    # the sharing study's subprocess: one peak-RSS probe (see export/studies/sharing.py)
+    # the sharing study's subprocess: one peak-RSS probe (see studies/optimizations/sharing.py)
     parser.add_argument("--rss", choices=SHARING_VARIANTS, help=argparse.SUPPRESS)
     parser.add_argument("--rss-graphs", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--rss-experts", choices=EXPERT_COUNTS, default="all", help=argparse.SUPPRESS)

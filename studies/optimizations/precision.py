@@ -1,6 +1,6 @@
 """Which int8 keeps a trained bundle's actions: each variant's fidelity on synthetic observations and on held-out frames.
 
-    python -m export.studies.precision BUNDLE --data HELDOUT [--samples 64] [--variants a,b,...] [--json out.json]
+    python -m studies precision BUNDLE --data HELDOUT [--samples 64] [--variants a,b,...] [--json out.json]
 
 Every variant is made by `quantize_bundle` with the gate off, then compared with the fp32 bundle (`fidelity.compare`:
 max action error with the fp32 expert forced, in % of the action range, and router agreement) on two sets of the same
@@ -256,7 +256,7 @@ def variant_names(parser: argparse.ArgumentParser, text: str, allowed) -> list[s
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m export.studies.precision", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m studies precision", description=__doc__.splitlines()[0])
     parser.add_argument("bundle", type=Path)
     parser.add_argument("--data", type=Path, required=True, help="a held-out demonstration set (the frames compared on)")
     parser.add_argument("--samples", type=int, default=64)

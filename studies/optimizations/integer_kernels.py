@@ -1,6 +1,6 @@
 """Which of ORT's integer matrix products are exact and fast on this CPU: the choice behind int8-tokens.
 
-    python -m export.studies.integer_kernels [--m 816 --k 2048 --n 4096] [--threads 2] [--rounds 3]
+    python -m studies integer_kernels [--m 816 --k 2048 --n 4096] [--threads 2] [--rounds 3]
 
 One product of full-range int8 values (every byte in -127..127, as per-token activations and 8-bit weights have),
 as MatMulInteger with each signedness (u8 operands carry zero point 128), against the exact int64 result, and the
@@ -84,7 +84,7 @@ def study(m: int = 816, k: int = 2048, n: int = 4096, threads: int = 2, rounds: 
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m export.studies.integer_kernels", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m studies integer_kernels", description=__doc__.splitlines()[0])
     parser.add_argument("--m", type=int, default=816)
     parser.add_argument("--k", type=int, default=2048)
     parser.add_argument("--n", type=int, default=4096)
