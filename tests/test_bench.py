@@ -9,7 +9,7 @@ import jsonschema
 import pytest
 from typer.testing import CliRunner
 
-from kinrt_edge.bench import flops, schema, sources, stats
+from kinrt_edge.bench import backend_sources, flops, schema, stats
 from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.runtime.bundle import load_bundle
@@ -141,7 +141,7 @@ def test_backend_ratios_pair_order():
 
 def test_torch_backend_needs_the_checkpoint(tiny_bundle, tmp_path):
     with pytest.raises(ConfigError, match="checkpoint"):
-        sources.prepare([tiny_bundle], ["torch", "ort"], tmp_path, None, None, 10)
+        backend_sources.prepare([tiny_bundle], ["torch", "ort"], tmp_path, None, None, 10)
     result = CliRunner().invoke(app, ["bench", str(tiny_bundle), "--backends", "torch"])
     assert result.exit_code == 1 and "checkpoint" in result.output
 

@@ -9,13 +9,13 @@ from dataclasses import replace
 
 import pytest
 
-from kinrt_edge.bench import merged_experts
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.core.manifest import read_manifest, write_manifest
+from studies import expert_loading
 
 
 def test_the_bench_reports_memory_and_speed_of_both_ways(tiny_bundle, tmp_path):
-    report = merged_experts.main([str(tiny_bundle), "--threads", "1", "--rounds", "2", "--json", str(tmp_path / "r.json")])
+    report = expert_loading.main([str(tiny_bundle), "--threads", "1", "--rounds", "2", "--json", str(tmp_path / "r.json")])
     probes = report["rss"]["probes"]
     assert [probes[k]["experts_loaded"] for k in ("one", "separate", "all")] == [1, 4, 4]
     assert [probes[k]["merged_session"] for k in ("one", "separate", "all")] == [False, False, True]
@@ -30,4 +30,4 @@ def test_a_bundle_without_a_merged_graph_is_named_with_the_fix(tiny_bundle, tmp_
     (bundle / "experts.onnx").unlink()
     write_manifest(bundle, replace(read_manifest(bundle), merged_experts=None))  # a bundle exported --no-merged-experts
     with pytest.raises(ConfigError, match="no merged expert graph; add one with `kinrt-edge merge-experts"):
-        merged_experts.main([str(bundle), "--threads", "1", "--rounds", "1"])
+        expert_loading.main([str(bundle), "--threads", "1", "--rounds", "1"])

@@ -8,7 +8,7 @@ import pytest
 
 from export.checkpoint import random_checkpoint, save_checkpoint
 from export.exporter import export_bundle
-from kinrt_edge.bench import rtc_graphs
+from studies import rtc_graphs
 
 BEFORE_RTC = Path(__file__).parent / "fixtures" / "bundle_before_rtc" / "bundle"
 

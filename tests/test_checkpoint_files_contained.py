@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from export import safetensors_checkpoint, sources
+from export import checkpoint_sources, safetensors_checkpoint
 from kinrt_edge.core.errors import ExportError, KinRTError
 
 FIXTURES = Path(__file__).parent / "fixtures" / "openpi"
@@ -54,7 +54,7 @@ def with_state_file(value):
 
 
 def load(folder: Path):
-    return sources.load_source(sources.detect(folder), action_mode="absolute", vit_heads=VIT_HEADS)
+    return checkpoint_sources.load_source(checkpoint_sources.detect(folder), action_mode="absolute", vit_heads=VIT_HEADS)
 
 
 def test_the_copied_folder_loads():  # the baseline every refusal below departs from

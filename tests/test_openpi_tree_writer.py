@@ -9,7 +9,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from export import openpi_checkpoint, sources
+from export import checkpoint_sources, openpi_checkpoint
 from export.openpi_tree_writer import dummy_size, full_size, leaf_shapes, write_tree
 
 
@@ -17,9 +17,9 @@ from export.openpi_tree_writer import dummy_size, full_size, leaf_shapes, write_
 def test_a_written_tree_imports_to_the_config_it_was_written_for(tmp_path, experts):
     config = dummy_size(experts)
     step = write_tree(tmp_path, config, seed=3)
-    source = sources.detect(step)
-    assert source.kind is sources.SourceKind.OPENPI_JAX
-    model = sources.load_source(source).model
+    source = checkpoint_sources.detect(step)
+    assert source.kind is checkpoint_sources.SourceKind.OPENPI_JAX
+    model = checkpoint_sources.load_source(source).model
     wanted = dataclasses.asdict(config)
     got = dataclasses.asdict(model.cfg)
     if not experts:  # a dense tree says nothing of a router
