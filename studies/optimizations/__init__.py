@@ -17,11 +17,11 @@ and their quotient; memory studies run each variant in its own subprocess. The s
     unrolled       T Euler steps unrolled in one graph vs one session call per step (needs --checkpoint; step_graph.py)
   sharing.py
     sharing        expert sessions sharing the bundle's common weights (add_initializer) vs not: RSS and speed
-  merged_experts.py (opt-in: only with --only merged_experts; 12 RSS subprocesses, ~12 min at paper widths)
+  merged_experts_study.py (opt-in: only with --only merged_experts; 12 RSS subprocesses, ~12 min at paper widths)
     merged_experts one session for all experts: the expert graphs merged under If(expert == k): RSS, speed, parity
   profile.py
     profile        ORT's per-op profile of the prefix and expert graphs: where the time goes (not a comparison)
-  fusions.py (opt-in: not in a full run, only with --only fusions; ~20 rewritten graphs per graph)
+  fusions_study.py (opt-in: not in a full run, only with --only fusions; ~20 rewritten graphs per graph)
     fusions        ORT's transformer optimizer and our RMSNorm/rotary/attention fusions: op counts, parity, speed
 
 timing.py holds what they share: interleaved timing, the Inputs (one observation's feeds), open_session.
