@@ -9,7 +9,7 @@ import jsonschema
 import pytest
 from typer.testing import CliRunner
 
-from kinrt_edge.bench import flops, schema, sources, stats
+from kinrt_edge.bench import backend_sources, flops, schema, stats
 from kinrt_edge.cli import app
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.runtime import kernel_forms
@@ -144,7 +144,7 @@ def test_backend_ratios_pair_order():
 
 def test_torch_backend_needs_the_checkpoint(tiny_bundle, tmp_path):
     with pytest.raises(ConfigError, match="checkpoint"):
-        sources.prepare([tiny_bundle], ["torch", "ort"], tmp_path, None, None, 10)
+        backend_sources.prepare([tiny_bundle], ["torch", "ort"], tmp_path, None, None, 10)
     result = CliRunner().invoke(app, ["bench", str(tiny_bundle), "--backends", "torch"])
     assert result.exit_code == 1 and "checkpoint" in result.output
 
@@ -190,7 +190,7 @@ def onnx_matmul_flops(path) -> int:
 
 
 def test_bundle_chunk_times_a_bundle_as_the_robot_runs_it(tiny_bundle, capsys):
-    from kinrt_edge.bench.bundle_chunk import main
+    from studies.bundle_chunk import main
 
     report = main([str(tiny_bundle), "--experts", "1", "--chunks", "2", "--threads", "1"])
     assert len(report["chunks_ms"]) == 2 and all(c["total"] > 0 for c in report["chunks_ms"])

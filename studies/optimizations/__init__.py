@@ -1,6 +1,6 @@
 """The optimizations tried for `kinrt-edge bench`, each measured against its alternative in one process run.
 
-    python -m export.studies BUNDLE [--checkpoint CKPT] [--threads 2] [--rounds 10] [--only NAME,...] [--json out.json]
+    python -m studies optimizations BUNDLE [--checkpoint CKPT] [--threads 2] [--rounds 10] [--only NAME,...] [--json out.json]
 
 Every study times its variants interleaved (A, B, A, B, ...) on the same inputs and reports p50s
 and their quotient; memory studies run each variant in its own subprocess. The studies, by file:
@@ -17,11 +17,11 @@ and their quotient; memory studies run each variant in its own subprocess. The s
     unrolled       T Euler steps unrolled in one graph vs one session call per step (needs --checkpoint; step_graph.py)
   sharing.py
     sharing        expert sessions sharing the bundle's common weights (add_initializer) vs not: RSS and speed
-  merged_experts.py (opt-in: only with --only merged_experts; 12 RSS subprocesses, ~12 min at paper widths)
+  merged_experts_study.py (opt-in: only with --only merged_experts; 12 RSS subprocesses, ~12 min at paper widths)
     merged_experts one session for all experts: the expert graphs merged under If(expert == k): RSS, speed, parity
   profile.py
     profile        ORT's per-op profile of the prefix and expert graphs: where the time goes (not a comparison)
-  fusions.py (opt-in: not in a full run, only with --only fusions; ~20 rewritten graphs per graph)
+  fusions_study.py (opt-in: not in a full run, only with --only fusions; ~20 rewritten graphs per graph)
     fusions        ORT's transformer optimizer and our RMSNorm/rotary/attention fusions: op counts, parity, speed
 
 timing.py holds what they share: interleaved timing, the Inputs (one observation's feeds), open_session.
@@ -34,16 +34,16 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from export.studies.fusions import study_fusions
-from export.studies.graph_forms import study_ffn, study_unrolled
-from export.studies.merged_experts import study_merged_experts
-from export.studies.profile import study_profile
-from export.studies.session import study_io_binding, study_opt_level, study_saved_model
-from export.studies.sharing import study_sharing
-from export.studies.threads import study_spinning, study_threads
-from export.studies.timing import Inputs
 from kinrt_edge.bench.runner import machine_info
 from kinrt_edge.core.errors import ConfigError
+from studies.optimizations.fusions_study import study_fusions
+from studies.optimizations.graph_forms import study_ffn, study_unrolled
+from studies.optimizations.merged_experts_study import study_merged_experts
+from studies.optimizations.profile import study_profile
+from studies.optimizations.session import study_io_binding, study_opt_level, study_saved_model
+from studies.optimizations.sharing import study_sharing
+from studies.optimizations.threads import study_spinning, study_threads
+from studies.optimizations.timing import Inputs
 
 # name -> study, in the order a full run takes them. Every study is called with the keyword arguments
 # bundle, threads, rounds, inputs, checkpoint and takes the ones it needs.
