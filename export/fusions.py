@@ -1,4 +1,4 @@
-"""Fewer, larger kernels: the exporter's own fusing rewrites, on graphs as `torch.onnx` traced them (issue 16).
+"""Fewer, larger kernels: the exporter's own fusing rewrites, on graphs as `torch.onnx` traced them.
 
 At demo widths ONNX Runtime is dispatch-bound (about 2,000 small kernels per chunk), so the exporter rewrites what
 ORT's own optimizer does not find in these graphs:

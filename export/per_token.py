@@ -15,10 +15,9 @@ static in the exported graphs); products that read the same x (Q, K and V; gate 
 Weights are int8 per output column (s_w = max|W| / 127), stored as uint8 with zero point 128. Both sides unsigned:
 ORT's u8 x u8 product is exact with full 8-bit weights on AVX2 (every byte at +-127 in tests/test_per_token.py), where
 its u8 x s8 kernels add pairs of products in saturating int16 (why the dynamic method keeps 7-bit weights) and its
-s8 x s8 product, exact too, is 2-3x slower than fp32 (the same BENCHMARKS.md section). This is the stored form only:
-where u8 x s8 is exact (VNNI, AMX) the runtime rewrites the loaded graph to int8 weights, zero point 0, before its
-session is made (kinrt_edge/runtime/kernel_forms.py): bit-identical, and per product 1.96x fp32 against u8 x u8's
-1.05x on an AVX-512 VNNI EPYC (issue 31).
+s8 x s8 product, exact too, is slower than fp32. This is the stored form only: where u8 x s8 is exact (VNNI, AMX)
+the runtime rewrites the loaded graph to int8 weights, zero point 0, before its session is made
+(kinrt_edge/runtime/kernel_forms.py): bit-identical, and faster there (``python -m studies integer_kernels``).
 """
 
 from __future__ import annotations
@@ -123,7 +122,7 @@ def quantize_per_token(model: onnx.ModelProto, excluded: list[str]) -> onnx.Mode
         shape = shapes[x][:-1] + [int(inits[w].dims[-1])]
         product = y if len(shape) == 2 else f"{p}.rows_out"
         nodes += [
-            # the integer product and the weights' column scale in one kernel (5 % faster than MatMulInteger, Cast, Mul)
+            # the integer product and the weights' column scale in one kernel (faster than MatMulInteger, Cast, Mul)
             helper.make_node(
                 "MatMulIntegerToFloat",
                 [u8, w_u8, names["one"], w_scale, names["zero_point"], names["zero_point"]],

@@ -61,13 +61,11 @@ DATASET_SEED = 0  # which frames of a held-out set the gate draws
 BLOCK_SIZE = 32  # weight-only methods: one scale per 32 input rows of each output column
 WEIGHT_BITS = {"int8-weights": 8, "int4": 4}
 # MatMulNBits' accuracy_level per graph: 4 computes in int8 (activations quantized per block, the fast CPU path),
-# 1 in fp32 from the dequantized weights. Measured on the shipped demo bundle (8-bit weights, 64 observations):
-# int8 activations in the prefix flip the router (98.4 %, 2.3 % of the action range), in the experts they do not
-# (100 %, 1.7 %); fp32 compute everywhere gives 1.6 % (BENCHMARKS.md, "Fast precision"). On held-out frames level 4 in
-# the prefix keeps the router but misses the gate (2.0 %), and on AVX2 it is slower than fp32 ("Block-wise int8 ...").
+# 1 in fp32 from the dequantized weights. On the shipped demo bundle int8 activations in the prefix flip the router
+# and miss the fidelity gate, in the experts they do not (figures: BENCHMARKS.md and docs/notes/benchmarks-history.md).
 ACCURACY_LEVEL = {"prefix": 1, "expert": 4}
-# Where int8-tokens quantizes: the prefix (84 % of a paper-width chunk). Per-token int8 in the experts as well takes the
-# action error on the shipped bundle's frames from 1.7 to 2.4 % of the range, over the gate (BENCHMARKS.md, "Per-token int8").
+# Where int8-tokens quantizes: the prefix (most of a paper-width chunk). Per-token int8 in the experts as well takes the
+# shipped bundle's action error over the fidelity gate (docs/notes/benchmarks-history.md, "Per-token int8").
 PER_TOKEN_GRAPHS = ("prefix",)
 _COMPUTE = {1: "fp32", 2: "fp16", 3: "bf16", 4: "int8 with activations quantized per block"}  # MatMulNBits accuracy_level
 
@@ -199,7 +197,7 @@ def _dynamic(model: onnx.ModelProto, dst: Path, excluded: list[str], reduce_rang
         op_types_to_quantize=QUANTIZED_OPS,
         per_channel=True,
         # 7-bit weights: x86 CPUs without VNNI multiply u8 x s8 pairs into saturating int16 sums, which full-range
-        # weights overflow (shipped bundle on AVX2: 23.5 % of the action range in 8 bits, 6.4 % in 7; BENCHMARKS.md)
+        # weights overflow (docs/notes/benchmarks-history.md)
         reduce_range=reduce_range,
         weight_type=QuantType.QInt8,
         nodes_to_exclude=excluded,

@@ -3,11 +3,11 @@ round trip with two bomb clients sending bombs all the while, against the same c
 
     python -m studies bomb_bench [--bundle DIR] [--protocol both] [--requests 50] [--threads 2] [--split-cores] [--json out.json]
 
-The bombs are those of issue 29: a 390 KB PNG that decodes to 20000 x 20000 pixels, a JPEG whose header says as much,
+The bombs: a 390 KB PNG that decodes to 20000 x 20000 pixels, a JPEG whose header says as much,
 a 57 MiB list of numbers as ``state``, JSON nested 50,000 deep, 56 MiB of base64 as ``state``, shapes ``[0, 2**70]`` and of 70 dimensions (diyrobot-tcp);
 the same list, a 50,000-deep msgpack, an array of 70 dimensions and one of 20000 x 20000 pixels declared (openpi). The
 server runs in this process as ``serve`` runs it, the probe (ping, then one inference, ``--requests`` times) on a
-thread, the two bomb clients in processes of their own, each sending its bombs one after another, all the while. Targets (issue 29): ping under 100 ms, inference p99 within 2x idle.
+thread, the two bomb clients in processes of their own, each sending its bombs one after another, all the while. Targets: ping under 100 ms, inference p99 within 2x idle.
 
 ``--split-cores`` gives the server (its event loop, decoding threads and ONNX Runtime's threads) one half of this
 process's CPUs and the clients the other half, as on a network where a hostile client's CPU is not the server's: what

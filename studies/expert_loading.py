@@ -5,7 +5,7 @@
 Peak RSS of prefix + expert sessions loaded three ways, each in a fresh process (`probe load --experts`): one expert
 graph; every expert graph, a session each; the merged graph. Then the chunk time of each expert, its own session
 against the merged one on the same inputs, timed in turns (A, B, A, B, ...) so a busy machine slows both alike.
-Issue 16's targets: merged RSS / one expert's <= 1.25, merged chunk time / per-expert session's <= 1.05.
+Targets: merged RSS / one expert's <= 1.25, merged chunk time / per-expert session's <= 1.05.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """A LeRobot ``pretrained_model`` folder and an openpi ``assets/`` folder are read only from inside themselves, and
 every field read from their JSON is typed: each bad value is one ExportError naming the file, the field, the value and
-what was expected (issue 29, items 3 and 4). Real folders: copies of the LeRobot pi0.5 fixture in tmp_path."""
+what was expected. Real folders: copies of the LeRobot pi0.5 fixture in tmp_path."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""A LeRobot dataset is read only from inside its folder and every meta field read is typed (issue 29, items 3 and 4):
+"""A LeRobot dataset is read only from inside its folder and every meta field read is typed:
 each bad value is one DatasetError naming the file, the field and the value. Real datasets in tmp_path, written by
 test_lerobot_dataset's v2.1 writer."""
 

@@ -10,8 +10,8 @@ paper; which one a CPU computes exactly, and faster, is decided by the kernel ON
   kernel (MlasGemmU8U8DispatchAvx2, 16-bit operands into vpmaddwd's int32 sums): exact. MLAS itself tells the two
   apart by `GemmU8U8Dispatch != GemmU8S8Dispatch` (MlasPlatformU8S8Overflow, used by ORT's quantizer for reduce_range).
 - x86-64 with AVX-VNNI, AVX-512 VNNI or AMX-INT8: u8 x s8 runs vpdpbusd (MlasGemmU8S8KernelAvxVnni / ...Avx512Vnni)
-  or AMX tiles (MlasGemmU8S8DispatchAmx), int32 sums: exact and about 2x u8 x u8, which stays on its AVX2/AVX-512
-  kernel (1.96x against 1.05x fp32 on an AVX-512 VNNI EPYC, export/studies/integer_kernels.py, issue 31).
+  or AMX tiles (MlasGemmU8S8DispatchAmx), int32 sums: exact and faster than u8 x u8, which stays on its AVX2/AVX-512
+  kernel (figures: ``python -m studies integer_kernels``, BENCHMARKS.md).
 - ARM64 with the dot-product instructions (HWCAP asimddp): u8 x u8 and u8 x s8 are one kernel,
   MlasGemmU8X8DispatchUdot (UDOT into int32; signed B is bit-flipped to unsigned and its zero point moved while
   packing), and with I8MM both are MlasGemmU8X8DispatchUmmla: exact, and the same speed, so the stored unsigned form
@@ -41,8 +41,8 @@ from kinrt_edge.core.fsio import write_json
 UNSIGNED_PRODUCT, SIGNED_PRODUCT = "u8 x u8", "u8 x s8"
 PRODUCTS = (UNSIGNED_PRODUCT, SIGNED_PRODUCT)
 # (rows, K, columns): K = 512 keeps every exact sum (<= 512 * 128 * 127) below 2^24, so float outputs hold them exactly;
-# 33 M multiply-adds, a few ms: large enough that the kernels' speeds, not the call overhead, are timed (at 64 x 512 x
-# 256 the two forms timed alike on AVX2, at 256 x 1024 x 1024 u8 x s8 was 1.42x; export/studies/integer_kernels.py)
+# 33 M multiply-adds, a few ms: large enough that the kernels' speeds, not the call overhead, are timed (a smaller
+# product timed both forms alike; studies/optimizations/integer_kernels.py measures the sizes)
 PROBE_SHAPE = (128, 512, 512)
 PROBE_ROUNDS = 12
 # CPU flags that decide MLAS's 8-bit kernels (x86 /proc/cpuinfo "flags", ARM64 "Features"): recorded with the probe

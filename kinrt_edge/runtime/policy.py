@@ -65,15 +65,13 @@ def session_options(threads: int | None, spinning: bool = False) -> ort.SessionO
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
     # Idle pool threads block instead of spinning: a robot computer shares its few cores with the
-    # control loop, cameras and CAN, and a spinning thread burns the cycles they need
-    # (BENCHMARKS.md: blocking is 5-10 % faster on a busy 2-core machine, equal on a quiet one).
+    # control loop, cameras and CAN, and a spinning thread burns the cycles they need (measured: BENCHMARKS.md).
     opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     return opts
 
 
 # At most this expert width, the expert graph is dispatch-bound (~100 small kernels per Euler step), and a second
-# intra-op thread costs more in hand-offs than it computes: at width 64 (demo) one thread ran a chunk 1.29x faster end
-# to end (prefix at 2); at width 1024 (paper) two threads ran the expert graph 1.72x faster (BENCHMARKS.md).
+# intra-op thread costs more in hand-offs than it computes; at paper widths two threads are faster (BENCHMARKS.md).
 DISPATCH_BOUND_EXPERT_WIDTH = 256
 
 

@@ -1,4 +1,4 @@
-"""Fewer, larger kernels (issue 16): ORT's transformer optimizer and our own fusing rewrites on the bundle's graphs.
+"""Fewer, larger kernels: ORT's transformer optimizer and our own fusing rewrites on the bundle's graphs.
 
 The rewrites are the exporter's own (export/fusions.py; `export --no-fuse` writes the graphs without them, which is
 what this study starts from). Nothing here changes a bundle: each variant is a rewritten copy in a temporary folder,

@@ -1,4 +1,4 @@
-"""One channel, one physical bus (issue 28, item 5): two channels naming one device are refused when the table and its
+"""One channel, one physical bus: two channels naming one device are refused when the table and its
 ``--channel`` overrides are read, naming both, before any port opens; a serial adapter that does not open gets a serial
 hint, never a SocketCAN one.
 

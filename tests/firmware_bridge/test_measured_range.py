@@ -1,4 +1,4 @@
-"""The bridge never commands a motor past the range its calibration saw it move through (issue 28, item 4b).
+"""The bridge never commands a motor past the range its calibration saw it move through.
 
 Whatever a table or calibration file says about the soft limits, the measured range (motor rad) is the motor's
 own fact; here the soft limits are widened behind the calibration's back and the virtual motor's commanded

@@ -1,4 +1,4 @@
-"""A calibration is checked against itself, its table and the URDF before it is applied (issue 28, item 4a).
+"""A calibration is checked against itself, its table and the URDF before it is applied.
 
 Each edit below is one a hand could make to a real calibration file (made by `kinrt-edge calibrate` on the virtual
 DIYRobot); each contradicts the file's own measured rest or range, and each once drove left_joint3 past the URDF's

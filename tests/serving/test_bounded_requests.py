@@ -1,4 +1,4 @@
-"""Bombs sent to `kinrt-edge serve` on the loopback (issue 29): each is refused by its header, shape or size before
+"""Bombs sent to `kinrt-edge serve` on the loopback: each is refused by its header, shape or size before
 anything is decoded, with one error reply; its connection and the server go on, and a request being checked delays no
 other client. The bombs are the benchmark's (studies/bomb_bench.py)."""
 

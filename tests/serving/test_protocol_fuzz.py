@@ -1,4 +1,4 @@
-"""Hypothesis over both server protocols' messages (issue 29): whatever a client sends, a served policy answers each
+"""Hypothesis over both server protocols' messages: whatever a client sends, a served policy answers each
 message once, in its protocol, with its actions or with one error that says what is wrong (never an internal error, a
 traceback or a closed connection), and a well-behaved client on another connection is answered all along."""
 
