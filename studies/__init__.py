@@ -18,7 +18,7 @@ STUDY_MODULES: dict[str, tuple[str, str]] = {
     ),
     "precision": ("studies.optimizations.precision", "which int8 keeps a trained bundle's actions (fidelity)"),
     "precision_speed": ("studies.optimizations.precision_speed", "what each precision variant costs (speed)"),
-    "integer_kernels": ("studies.optimizations.integer_kernels", "which of ORT's integer matrix products are exact and fast here"),
+    "integer_kernels": ("studies.optimizations.integer_products", "which of ORT's integer matrix products are exact and fast here"),
     "expert_loading": ("studies.expert_loading", "peak RSS and chunk time of the merged expert graph beside one session per expert"),
     "bundle_chunk": ("studies.bundle_chunk", "a bundle's chunk as the robot runs it: load time, per-stage ms, resident memory"),
     "rtc_graphs": ("studies.rtc_graphs", "what real-time chunking costs inside the expert graph"),

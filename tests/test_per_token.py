@@ -115,7 +115,7 @@ def test_int8_tokens_bundle(tiny_bundle, tmp_path):
 
 
 def test_the_kernel_study_finds_the_unsigned_product_exact(capsys):
-    from studies.optimizations.integer_kernels import main, study
+    from studies.optimizations.integer_products import main, study
 
     report = study(m=8, k=64, n=16, threads=1, rounds=1)
     kernels = report["kernels"]

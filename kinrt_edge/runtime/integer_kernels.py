@@ -42,7 +42,7 @@ UNSIGNED_PRODUCT, SIGNED_PRODUCT = "u8 x u8", "u8 x s8"
 PRODUCTS = (UNSIGNED_PRODUCT, SIGNED_PRODUCT)
 # (rows, K, columns): K = 512 keeps every exact sum (<= 512 * 128 * 127) below 2^24, so float outputs hold them exactly;
 # 33 M multiply-adds, a few ms: large enough that the kernels' speeds, not the call overhead, are timed (a smaller
-# product timed both forms alike; studies/optimizations/integer_kernels.py measures the sizes)
+# product timed both forms alike; studies/optimizations/integer_products.py measures the sizes)
 PROBE_SHAPE = (128, 512, 512)
 PROBE_ROUNDS = 12
 # CPU flags that decide MLAS's 8-bit kernels (x86 /proc/cpuinfo "flags", ARM64 "Features"): recorded with the probe
