@@ -1,9 +1,10 @@
 """The motor families: one line each, mapping a table's ``family`` to the package that speaks it.
 
 A family's package holds ``frames`` (its CAN frames, pure functions), ``protocol`` (its
-``MotorProtocol`` as ``PROTOCOL``) and ``virtual`` (its simulated motor, ``virtual_motor``,
-which plugs into ``firmware_bridge.rehearsal.server``). The bus asks ``protocol_for``; the
-virtual robot asks ``virtual_motor_for``. Each is imported on first use, so the production
+``MotorProtocol`` as ``PROTOCOL``), ``table_rules`` (its models and what its ``[[motor]]``
+entries hold beyond the common fields) and ``virtual`` (its simulated motor, ``virtual_motor``,
+which plugs into ``firmware_bridge.rehearsal.server``). The bus asks ``protocol_for``, the motor
+table ``table_rules_for``, the virtual robot ``virtual_motor_for``. Each is imported on first use, so the production
 path never loads a simulator. Adding a family = its package, its tests, one line here.
 """
 
@@ -35,6 +36,12 @@ def _module(family: str, part: str) -> ModuleType:
 def protocol_for(family: str) -> MotorProtocol:
     """The family's ``MotorProtocol``."""
     return _module(family, "protocol").PROTOCOL
+
+
+def table_rules_for(family: str) -> ModuleType:
+    """The family's ``table_rules`` module (MODELS, CUSTOM_MODELS, FIELDS, ids, motor_limits, gain_limits,
+    arbitration_ids)."""
+    return _module(family, "table_rules")
 
 
 def virtual_motor_for(family: str):

@@ -8,9 +8,10 @@ motor's ``channel`` names; either left out falls back to the bus's interface and
 the channel's name as its device), and one
 ``[[motor]]`` per joint in the robot's joint order. A motor's ``role`` ("joint", the default, or
 "held": not driven by the caller, held still at its pose at enable; see ``ROLES``). A motor's ``family`` ("damiao", the
-default, or "robstride") picks the protocol the bus speaks to it and the models its
-``model`` names (``FAMILY_MODELS``; mapping ranges belong to the model). A RobStride motor
-needs no ``master_id`` (it replies to the host id) but must give its motor-side
+default, or "robstride") picks the protocol the bus speaks to it, the models its
+``model`` names (mapping ranges belong to the model) and the fields its entry holds beyond the
+common ones: each family's ``table_rules`` (``firmware_bridge/families.py``). A Damiao motor gives
+its ``master_id``; a RobStride motor replies to the host id and must give its motor-side
 protections ``limit_spd`` (rad/s), ``limit_cur`` (A), ``limit_torque`` (Nm), written and
 read back at start. ``[calibration] required = true`` says the table's zeros are placeholders: the bus
 enables it only once a calibration (``firmware_bridge.calibration``) is applied. It is validated on load;
@@ -33,31 +34,17 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from firmware_bridge.damiao.frames import KD_MAX, KP_MAX, POS_VEL_BASE, REGISTER_ID, VEL_BASE, MappingRanges
+from firmware_bridge.damiao.frames import KD_MAX, MappingRanges
 from firmware_bridge.errors import MotorTableError
-from firmware_bridge.robstride.frames import HOST_ID as ROBSTRIDE_HOST_ID
-from firmware_bridge.robstride.frames import MAX_MOTOR_ID as ROBSTRIDE_MAX_ID
-from firmware_bridge.robstride.frames import MODEL_RANGES as ROBSTRIDE_MODELS
+from firmware_bridge.families import families, table_rules_for
 from firmware_bridge.robstride.frames import RobstrideRanges
 
-# Factory mapping ranges (PMAX rad, VMAX rad/s, TMAX Nm); the bus reads the
-# registers back at start and refuses a motor whose registers disagree.
-MOTOR_MODELS: dict[str, MappingRanges] = {
-    "DM4310": MappingRanges(12.5, 30.0, 10.0),
-    "DM4340": MappingRanges(12.5, 10.0, 28.0),
-    "DM6006": MappingRanges(12.5, 45.0, 20.0),
-    "DM3507": MappingRanges(12.5, 50.0, 5.0),
-}
-
-# Each family's models; a motor's ``family`` (default "damiao") picks which protocol the bus speaks to it.
-# RobStride ranges also carry kp/kd (the motor model maps its gains too); its motors are never read back.
-FAMILY_MODELS: dict[str, dict[str, MappingRanges | RobstrideRanges]] = {"damiao": MOTOR_MODELS, "robstride": dict(ROBSTRIDE_MODELS)}
+# The entry fields that only some families take, and which family takes each.
+FAMILY_FIELDS: dict[str, str] = {field: family for family in families() for field in table_rules_for(family).FIELDS}
 # A "joint" follows the caller's targets; a "held" motor (a base wheel, a lift during arm tasks) is set up,
 # watched and shut down like any other but its setpoint is fixed: its measured pose at enable, zero velocity,
 # its own kp/kd (kp = 0 holds only zero speed: the MIT velocity-damping hold of a wheel).
 ROLES = ("joint", "held")
-# The motor-side protections a RobStride motor is given at start (parameters, written and read back).
-ROBSTRIDE_LIMITS = ("limit_spd", "limit_cur", "limit_torque")  # rad/s, A, Nm (motor side)
 
 
 @dataclass(frozen=True)
@@ -79,7 +66,7 @@ class JointMotor:
     rest: float  # park pose, joint units
     max_tracking_error: float  # motor rad; |measured - setpoint| beyond this trips (stuck, overloaded)
     park_tolerance: float  # motor rad; parked when |measured - rest| is within this
-    family: str = "damiao"  # the motor family (its protocol); see ``FAMILY_MODELS``
+    family: str = "damiao"  # the motor family (its protocol and table rules): firmware_bridge/families.py
     motor_limits: tuple[tuple[str, float], ...] = ()  # RobStride: (limit_spd, limit_cur, limit_torque) pairs
     role: str = "joint"  # "joint": driven by the caller's targets; "held": held still at its pose at enable (``ROLES``)
     # Motor rad: the range a calibration saw this motor move through (None: uncalibrated). The bus never commands
@@ -210,8 +197,8 @@ _MOTOR_REQUIRED = ("joint", "motor_id", "model", "kp", "kd", "lower", "upper", "
 _MOTOR_OPTIONAL = {
     "role": "joint",
     "family": "damiao",
-    "master_id": None,  # required for Damiao; a RobStride motor replies to the host id
-    **dict.fromkeys(ROBSTRIDE_LIMITS),
+    "master_id": None,  # the feedback id: each family's table_rules say whether it is needed
+    **dict.fromkeys(FAMILY_FIELDS),
     "channel": None,
     "direction": 1,
     "zero_offset": 0.0,
@@ -283,7 +270,7 @@ def _parse(data: dict, source: str) -> MotorTable:
         damping_s=where.number(raw, "damping_s", lo=0, hi=60),
     )
 
-    models = dict(MOTOR_MODELS)
+    models: dict[str, MappingRanges] = {}  # the table's own models, for the families that take them
     for name, spec in _check_keys(_Where(source, "models"), data.get("models", {}), set(data.get("models", {}))).items():
         where = _Where(source, f"models.{name}")
         _check_keys(where, spec, {"pmax", "vmax", "tmax"}, ("pmax", "vmax", "tmax"))
@@ -355,38 +342,22 @@ def _parse_motor(i: int, entry: Any, models: dict[str, MappingRanges], bridge: B
         raise where.fail("channel", f"must be a non-empty string (or left out for the robot's channel), got {m['channel']!r}")
     if m["role"] not in ROLES:
         raise where.fail("role", f"must be one of {', '.join(map(repr, ROLES))}, got {m['role']!r}")
-    if m["family"] not in FAMILY_MODELS:
-        raise where.fail("family", f"unknown motor family {m['family']!r}; known: {', '.join(FAMILY_MODELS)}")
-    if m["family"] != "damiao":
-        models = FAMILY_MODELS[m["family"]]
+    if m["family"] not in families():
+        raise where.fail("family", f"unknown motor family {m['family']!r}; known: {', '.join(families())}")
+    rules = table_rules_for(m["family"])
+    for field, family in FAMILY_FIELDS.items():
+        if m[field] is not None and field not in rules.FIELDS:
+            owner = table_rules_for(family).NAME
+            raise where.fail(field, f'only a {owner} motor takes it (set family = "{family}")')
+    models = {**rules.MODELS, **(models if rules.CUSTOM_MODELS else {})}
     if m["model"] not in models:
         raise where.fail("model", f"unknown model {m['model']!r}; known: {', '.join(models)} (or add a [models.NAME] table)")
     if m["direction"] not in (1, -1) or isinstance(m["direction"], bool):
         raise where.fail("direction", f"must be 1 or -1, got {m['direction']!r}")
     ranges = models[m["model"]]
-    robstride = m["family"] == "robstride"
-    limits: tuple[tuple[str, float], ...] = ()
-    if robstride:
-        motor_id = where.number(m, "motor_id", lo=1, hi=ROBSTRIDE_MAX_ID, integer=True)
-        if m["master_id"] is not None:
-            where.number(m, "master_id", lo=ROBSTRIDE_HOST_ID, hi=ROBSTRIDE_HOST_ID, integer=True)
-        master_id = ROBSTRIDE_HOST_ID
-        # Fail safe: a RobStride motor's own protections must be chosen, never left at the factory maxima.
-        bounds = {"limit_spd": ranges.vmax, "limit_cur": math.inf, "limit_torque": ranges.tmax}
-        for field in ROBSTRIDE_LIMITS:
-            if m[field] is None:
-                raise where.fail(field, "missing (required for a RobStride motor: the motor-side protection written at start)")
-        limits = tuple((f, where.number(m, f, lo=0, hi=bounds[f], lo_open=True)) for f in ROBSTRIDE_LIMITS)
-        kp_max, kd_max = ranges.kpmax, ranges.kdmax
-    else:
-        motor_id = where.number(m, "motor_id", lo=1, hi=REGISTER_ID - 1, integer=True)
-        if m["master_id"] is None:
-            raise where.fail("master_id", "missing (required)")
-        master_id = where.number(m, "master_id", lo=1, hi=REGISTER_ID - 1, integer=True)
-        for field in ROBSTRIDE_LIMITS:
-            if m[field] is not None:
-                raise where.fail(field, 'only a RobStride motor takes it (set family = "robstride")')
-        kp_max, kd_max = KP_MAX, KD_MAX
+    motor_id, master_id = rules.ids(where, m)
+    limits = rules.motor_limits(where, m, ranges)
+    kp_max, kd_max = rules.gain_limits(ranges)
     lower = where.number(m, "lower")
     upper = where.number(m, "upper")
     if lower >= upper:
@@ -457,11 +428,7 @@ def _check_unique(motors: tuple[JointMotor, ...], source: str) -> None:
         if m.joint in seen_joints:
             raise where.fail("joint", f"{m.joint!r} already used by motor[{seen_joints[m.joint]}]")
         seen_joints[m.joint] = i
-        if m.family == "robstride":  # 29-bit ids carry the motor id; replies all go to the host id
-            ids = {"motor_id": [m.motor_id]}
-        else:
-            ids = {"motor_id": [m.motor_id, POS_VEL_BASE + m.motor_id, VEL_BASE + m.motor_id], "master_id": [m.master_id]}
-        for field, arb_ids in ids.items():
+        for field, arb_ids in table_rules_for(m.family).arbitration_ids(m).items():
             for arb in arb_ids:
                 key = (m.channel, m.family, arb)
                 if key in used:

@@ -13,10 +13,11 @@ ROOT = Path(__file__).resolve().parents[1]
 TREES = ("kinrt_edge", "export", "firmware_bridge", "studies")
 PACKAGE_FILES = {"__init__.py", "__main__.py"}
 PARALLEL = {
-    # each motor family's own frames, motor protocol and virtual motor (firmware_bridge/damiao/, firmware_bridge/robstride/)
+    # each motor family's own frames, motor protocol, table rules and virtual motor (firmware_bridge/damiao/, robstride/)
     "frames.py": {"firmware_bridge/damiao/frames.py", "firmware_bridge/robstride/frames.py"},
     "protocol.py": {"firmware_bridge/damiao/protocol.py", "firmware_bridge/robstride/protocol.py"},
     "virtual.py": {"firmware_bridge/damiao/virtual.py", "firmware_bridge/robstride/virtual.py"},
+    "table_rules.py": {"firmware_bridge/damiao/table_rules.py", "firmware_bridge/robstride/table_rules.py"},
     # each package's own: the edge CLI and the training side's plug-in commands; each package's exception tree
     "cli.py": {"kinrt_edge/cli.py", "export/cli.py"},
     "errors.py": {"kinrt_edge/core/errors.py", "firmware_bridge/errors.py"},

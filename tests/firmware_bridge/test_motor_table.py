@@ -5,8 +5,9 @@ from pathlib import Path
 
 import pytest
 
+from firmware_bridge.damiao.table_rules import MODELS as MOTOR_MODELS
 from firmware_bridge.errors import MotorTableError
-from firmware_bridge.motor_table import MOTOR_MODELS, MotorTable
+from firmware_bridge.motor_table import MotorTable
 from kinrt_edge.core.joints import GRIPPER_INDICES, JOINT_NAMES
 
 ROOT = Path(__file__).resolve().parents[2]
