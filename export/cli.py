@@ -266,7 +266,7 @@ def export_cmd(
         None,
         help="Write a quantized variant, checked against fp32 (action error <= 2 % of range, router agreement >= 99 %): "
         "int8 (dynamic), int8-weights or int4 (weight-only, block-wise MatMulNBits), int8-tokens (per-token activations in "
-        "the prefix). export/quantize.py says more.",
+        "the prefix: the fast one that passes the gate). export/quantize.py says more; `kinrt-edge bench --quantize` times them.",
     ),
     fidelity_data: Optional[Path] = typer.Option(
         None,

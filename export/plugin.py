@@ -1,6 +1,6 @@
 """The training-side services the edge CLI reaches through the `kinrt_edge.training` entry point
 (see `kinrt_edge/plugins.py`): the torch policy for `bench` and `eval --torch`, and the checkpoints,
-exports and int8 variants `bench` makes when it is given less than every backend needs."""
+exports and quantized variants `bench` makes when it is given less than every backend needs."""
 
 from __future__ import annotations
 
@@ -34,7 +34,9 @@ def export(checkpoint: Path, out_dir: Path, steps: int, progress: Callable[[str]
     return export_bundle(checkpoint, out_dir, steps=steps, force=True, progress=progress)
 
 
-def quantize(bundle: Path, out_dir: Path, progress: Callable[[str], None]) -> Manifest:
-    """The bench's int8 variant: timed whatever its fidelity, which the bench measures and reports beside it (the
-    gate that refuses to write a variant is export's)."""
-    return quantize_bundle(bundle, out_dir, force=True, progress=progress, max_err_pct_range=float("inf"), min_router_agreement=0.0)
+def quantize(bundle: Path, out_dir: Path, method: str, progress: Callable[[str], None]) -> Manifest:
+    """The bench's ``method`` variant (`export --quantize` METHOD): timed whatever its fidelity, which the bench measures
+    and reports beside it (the gate that refuses to write a variant is export's)."""
+    return quantize_bundle(
+        bundle, out_dir, method=method, force=True, progress=progress, max_err_pct_range=float("inf"), min_router_agreement=0.0
+    )

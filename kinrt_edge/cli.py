@@ -430,6 +430,11 @@ def bench_cmd(
     iters: int = typer.Option(20, min=1, help="Timed rounds; each runs every backend once on the same observation."),
     warmup: int = typer.Option(3, min=0, help="Untimed rounds first."),
     backends: Optional[str] = typer.Option(None, help="Comma-separated subset of torch,ort,ort-int8 (default: all the sources allow)."),
+    quantize: Optional[str] = typer.Option(
+        None,
+        help="Also time these `export --quantize` methods, comma-separated (e.g. int8-tokens,int8), each as backend ort-METHOD "
+        "beside ort in the same rounds, with its ratio ort/ort-METHOD and fidelity against ort (variants made in the work folder).",
+    ),
     fidelity_samples: int = typer.Option(32, min=1, help="Observations for the fidelity figures (the timed ones count)."),
     steps: int = typer.Option(10, min=1, help="Euler steps when the bench exports the checkpoint itself."),
     work_dir: Optional[Path] = typer.Option(None, help="Keep made checkpoints/bundles here and reuse them (default: a temporary folder)."),
@@ -448,7 +453,7 @@ def bench_cmd(
     ),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the whole report (schema: kinrt_edge/bench/schema.py)."),
 ):
-    """Side-by-side CPU latency of torch eager, ONNX Runtime fp32 and int8: stages, peak, RSS, fidelity."""
+    """Side-by-side CPU latency of torch eager, ONNX Runtime fp32 and int8 (and --quantize's): stages, peak, RSS, fidelity."""
     import tempfile
 
     from kinrt_edge.bench import backend_sources as bench_sources
@@ -460,10 +465,13 @@ def bench_cmd(
         check_output_file(json_out, "--json")  # before the benchmark, not after it
     omp_wait_policy = runner.thread_wait_policy(spin)  # before anything loads torch
     measured_policies = runner.parse_torch_policies(torch_policies)  # refused before anything is made or run
-    wanted = _bench_backends(backends, runner.BACKENDS)
+    wanted = _bench_backends(backends, runner.DEFAULT_BACKENDS)
+    variants = runner.parse_quantize(quantize)  # an unknown method: refused before anything is made
     depth = _full_depth(full_depth, preset, layers)
     with tempfile.TemporaryDirectory(prefix="kinrt-bench-") as tmp, console.status("preparing") as status:
-        paths = bench_sources.prepare(list(sources or []), wanted, work_dir or Path(tmp), preset, layers, steps, progress=status.update)
+        paths = bench_sources.prepare(
+            list(sources or []), wanted, work_dir or Path(tmp), preset, layers, steps, progress=status.update, quantize=variants
+        )
         spec = runner.BenchSpec(
             paths=paths,
             threads=threads,
@@ -509,7 +517,7 @@ def _bundle_steps(paths: dict, default: int) -> int:
     """The torch backend runs as many Euler steps as the bundles it is compared with."""
     from kinrt_edge.core.manifest import read_manifest
 
-    bundle = paths.get("ort") or paths.get("ort-int8")
+    bundle = next((path for name, path in paths.items() if name != "torch"), None)
     return read_manifest(bundle).steps if bundle else default
 
 

@@ -10,7 +10,7 @@ pytest plugins and python-can interfaces are found:
                             torch_settings() -> dict          (torch build and threads, for bench reports)
                             random_checkpoint(preset, layers, path)
                             export(checkpoint, out_dir, steps, progress) -> Manifest
-                            quantize(bundle, out_dir, progress) -> Manifest
+                            quantize(bundle, out_dir, method, progress) -> Manifest   (method: QUANTIZATIONS)
 
 When the training extra is not installed, whatever needs it fails with one line naming the install.
 """

@@ -196,3 +196,44 @@ def test_bundle_chunk_times_a_bundle_as_the_robot_runs_it(tiny_bundle, capsys):
     assert len(report["chunks_ms"]) == 2 and all(c["total"] > 0 for c in report["chunks_ms"])
     assert report["peak_rss_gib"] >= report["rss_gib"] > 0 and report["load_s"] > 0
     assert "chunk 1:" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def quantized_report(tiny_bundle, tmp_path_factory) -> tuple[dict, object]:
+    """`--quantize int8-tokens,int8`: each variant made from the fp32 bundle and timed beside ort in the same rounds."""
+    out = tmp_path_factory.mktemp("bench_quantize")
+    args = ["bench", str(tiny_bundle), "--backends", "ort", "--quantize", "int8-tokens,int8", "--threads", "1", "--iters", "2"]
+    args += ["--warmup", "0", "--fidelity-samples", "2", "--no-probes", "--work-dir", str(out / "work"), "--json", str(out / "q.json")]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "ort-int8-tokens" in result.output
+    return json.loads((out / "q.json").read_text()), out / "work"
+
+
+def test_quantize_times_each_method_beside_fp32(quantized_report, tiny_bundle):
+    report, work = quantized_report
+    schema.validate(report)
+    assert list(report["backends"]) == ["ort", "ort-int8", "ort-int8-tokens"] == report["settings"]["backends"]
+    for name, b in report["backends"].items():  # the same rounds: every backend timed once in each
+        assert b["e2e_ms"]["n"] == 2 and b["stages"]["prefix"]["n"] == 2, name
+    for method in ("int8", "int8-tokens"):
+        ratio = report["ratios"][f"ort/ort-{method}"]
+        assert ratio["e2e_p50"] > 0
+        assert ratio["e2e_p50"] == pytest.approx(
+            report["backends"]["ort"]["e2e_ms"]["p50"] / report["backends"][f"ort-{method}"]["e2e_ms"]["p50"]
+        )
+        assert report["fidelity"][f"ort-{method}"]["reference"] == "ort"
+        assert load_bundle(report["backends"][f"ort-{method}"]["path"]).quantization == method
+    # a bundle quantized as METHOD is taken as ort-METHOD's source, not made again
+    assert backend_sources.classify([work / "int8-tokens"]) == {"int8-tokens": work / "int8-tokens"}
+    paths = backend_sources.prepare([tiny_bundle, work / "int8-tokens"], ["ort"], work, None, None, 10, quantize=["ort-int8-tokens"])
+    assert paths == {"ort": tiny_bundle, "ort-int8-tokens": work / "int8-tokens"}
+
+
+def test_quantize_refuses_an_unknown_method_before_any_work(tiny_bundle, tmp_path):
+    from kinrt_edge.core.manifest import QUANTIZATIONS
+
+    result = CliRunner().invoke(app, ["bench", str(tiny_bundle), "--quantize", "int8-tokens,int9", "--work-dir", str(tmp_path / "w")])
+    assert result.exit_code == 1 and "--quantize: unknown method int9" in result.output
+    assert all(method in result.output for method in QUANTIZATIONS)
+    assert not (tmp_path / "w").exists()

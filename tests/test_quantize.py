@@ -137,8 +137,7 @@ def test_weight_only_variants_use_block_quantized_kernels(method, tiny_bundle, t
     state = p.state_stats.mean.astype(np.float32)
     a, b = q.infer(images, "pick box", state, seed=3, expert=0), p.infer(images, "pick box", state, seed=3, expert=0)
     assert 0 < np.abs(a.normalized_actions - b.normalized_actions).max() < 0.1
-    with pytest.raises(ConfigError, match=f"is quantized as {method}; bench compares torch, fp32 and dynamic int8"):
-        classify([out])  # kinrt-edge bench would otherwise time it as fp32
+    assert classify([out]) == {method: out}  # kinrt-edge bench times it as ort-METHOD, not as fp32
 
 
 def test_weight_only_int8_passes_the_gate_that_refuses_int4(tiny_bundle, tmp_path):

@@ -104,11 +104,17 @@ def _blas_name(np) -> str:
         return "unknown"
 
 
+def _backend(name: str) -> str:
+    if name != "torch" and not name.startswith("ort"):
+        raise argparse.ArgumentTypeError(f"{name!r}: torch or an ort backend (ort, ort-METHOD)")
+    return name
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m kinrt_edge.bench.probe")
     sub = parser.add_subparsers(dest="what", required=True)
     load = sub.add_parser("load")
-    load.add_argument("backend", choices=["ort", "ort-int8", "torch"])
+    load.add_argument("backend", type=_backend, help="torch (PATH: a checkpoint) or ort, ort-int8, ort-METHOD (PATH: a bundle)")
     load.add_argument("path")
     load.add_argument("--threads", type=int, required=True)
     load.add_argument("--experts", choices=["one", "all", "separate"], default="all")

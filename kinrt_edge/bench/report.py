@@ -90,7 +90,8 @@ def print_report(report: dict, console: Console) -> None:
 def print_torch_policies(tp: dict, console: Console) -> None:
     """Every torch thread policy of the run, the fastest (the one the torch ratios use) marked."""
     table = Table(title="torch thread policies, each in its own process, same rounds (ms: p50 / p95 / p99); torch = the fastest")
-    for col in ("policy", "OMP_WAIT_POLICY, threads", "end to end", "prefix", "denoise", "torch/ort", "torch/ort-int8"):
+    pairs = list(dict.fromkeys(pair for v in tp["variants"].values() for pair in v["ratios"]))  # torch/ort, torch/ort-int8, ...
+    for col in ("policy", "OMP_WAIT_POLICY, threads", "end to end", "prefix", "denoise", *pairs):
         table.add_column(col, justify="right" if col.startswith(("end", "prefix", "denoise", "torch")) else "left")
     for name, v in tp["variants"].items():
         child = v["child"]  # as the worker process itself saw them
@@ -101,8 +102,7 @@ def print_torch_policies(tp: dict, console: Console) -> None:
             _pct(v["e2e_ms"]),
             _pct(v["stages"]["prefix"]),
             _pct(v["stages"]["denoise"]),
-            _ratio(v, "torch/ort"),
-            _ratio(v, "torch/ort-int8"),
+            *(_ratio(v, pair) for pair in pairs),
         )
     console.print(table)
     console.print(f"* torch at its best: [bold]{tp['best']}[/] (lowest end-to-end p50); the torch rows and ratios above and below are its")

@@ -34,19 +34,23 @@ from pathlib import Path
 import numpy as np
 
 from kinrt_edge.bench import fidelity, flops, stats
+from kinrt_edge.bench.backend_sources import QUANTIZED
 from kinrt_edge.bench.observations import observation
 from kinrt_edge.bench.probe import THREAD_ENV
 from kinrt_edge.bench.torch_variants import DESCRIBE, TORCH_POLICIES, TorchWorker, parse_policies, policy_env
 from kinrt_edge.core.errors import ConfigError, KinRTError
 from kinrt_edge.core.joints import NUM_JOINTS
+from kinrt_edge.core.manifest import QUANTIZATIONS
 from kinrt_edge.plugins import training_side
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.safety import SafetyLayer
 
-BACKENDS = ("torch", "ort", "ort-int8")  # also the order of the ratios: slower-expected first
+DEFAULT_BACKENDS = ("torch", "ort", "ort-int8")  # what a bench runs unless told otherwise (--backends picks among them)
+# QUANTIZED's ort-METHOD: the fp32 bundle quantized by `export --quantize METHOD` (ort-int8 is int8's); `--quantize` adds them
+BACKENDS = ("torch", "ort", *QUANTIZED)  # also the order of the ratios: slower-expected first
 SCHEMA_VERSION = 2  # 2: torch is the fastest of several thread policies (torch_policies)
-# Fidelity: each backend against the first present of these references.
-REFERENCES = {"ort": ("torch",), "ort-int8": ("ort", "torch"), "torch": ()}
+# Fidelity: each backend against the first present of these references (every quantized variant against fp32).
+REFERENCES = {"torch": (), "ort": ("torch",), **{name: ("ort", "torch") for name in QUANTIZED}}
 
 
 @dataclass
@@ -77,6 +81,15 @@ def thread_wait_policy(spinning: bool) -> str:
     if not spinning:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     return os.environ.get("OMP_WAIT_POLICY", "default")
+
+
+def parse_quantize(text: str | None) -> list[str]:
+    """`--quantize int8-tokens,int8`: the backends (ort-METHOD) those methods add; ConfigError on an unknown method."""
+    methods = [m.strip() for m in (text or "").split(",") if m.strip()]
+    unknown = [m for m in methods if m not in QUANTIZATIONS]
+    if unknown or (text is not None and not methods):
+        raise ConfigError(f"--quantize: unknown method {', '.join(unknown) or repr(text)}; choose from {', '.join(QUANTIZATIONS)}")
+    return [f"ort-{m}" for m in dict.fromkeys(methods)]
 
 
 def parse_torch_policies(text: str | None) -> tuple[str, ...]:

@@ -12,9 +12,17 @@ chunks were checked.
 Version 2 (version 1 plus): torch runs under several thread policies in one run (torch_policies); backends.torch
 is the fastest of them by end-to-end p50 (backends.torch.torch_policy names it), so ratios["torch/..."] are
 against torch at its best; torch_policies.variants.<policy> holds each policy's figures and ratios beside it.
+
+Backend names: torch, ort (fp32), ort-int8 (dynamic int8) and, with `--quantize METHOD`, ort-METHOD for the other
+methods of `export --quantize` (same fields as ort-int8's; fidelity against ort; ratios["ort/ort-METHOD"]). A
+compatible addition to version 2: the report's shape is unchanged.
 """
 
 from __future__ import annotations
+
+import re
+
+from kinrt_edge.core.manifest import QUANTIZATIONS
 
 _PCT = {
     "type": "object",
@@ -23,12 +31,14 @@ _PCT = {
     | {"n": {"type": "integer", "minimum": 1}},
 }
 _NUM = {"type": "number", "minimum": 0}
-_BACKEND_NAME = {"enum": ["torch", "ort", "ort-int8"]}
+# torch, ort, and ort-METHOD for each quantization method (ort-int8: int8's; `bench --quantize METHOD` adds the others)
+_NAME = "(torch|ort" + "".join(f"|ort-{re.escape(m)}" for m in QUANTIZATIONS) + ")"
+_BACKEND_NAME = {"type": "string", "pattern": f"^{_NAME}$"}
 _TORCH_POLICY = {"enum": ["passive", "default", "single"]}
 _RATIOS = {
     "type": "object",
     "patternProperties": {
-        "^(torch|ort|ort-int8)/(torch|ort|ort-int8)$": {
+        f"^{_NAME}/{_NAME}$": {
             "type": "object",
             "required": ["e2e_p50"],
             "additionalProperties": {"type": "number", "exclusiveMinimum": 0},
