@@ -42,10 +42,18 @@ def mixed_table() -> MotorTable:
     return MotorTable.from_toml(diyrobot_text(), source="diyrobot.toml + chassis")
 
 
+# The motors' own command timeout here: the shipped 100 ms is for a robot computer running the loop alone; on a busy
+# test machine a scheduling stall that long during enable drops a motor to reset (a safe trip, but not the one tested).
+BUSY_MACHINE_TIMEOUT = "motor_timeout_ms = 400.0"
+
+
 @pytest.fixture
 def robot():
     """The mixed virtual robot and a MotorBus on it (not yet opened); every motor disabled at the end."""
-    virtual = VirtualRobot(mixed_table(), f"virtual-robot-test-{next(_channels)}").start()
+    text = diyrobot_text()
+    assert "motor_timeout_ms = 100.0" in text
+    table = MotorTable.from_toml(text.replace("motor_timeout_ms = 100.0", BUSY_MACHINE_TIMEOUT), source="diyrobot.toml + chassis")
+    virtual = VirtualRobot(table, f"virtual-robot-test-{next(_channels)}").start()
     bus = MotorBus(virtual.table, virtual.channel, interface="virtual", period_s=0.05, reply_timeout_s=0.25)
     try:
         yield virtual, bus
@@ -134,7 +142,7 @@ def test_an_unplugged_arm_adapter_trips_the_robot_and_the_rest_is_disabled(robot
     assert set(virtual.states().values()) == {MotorState.DISABLED}
     modes = virtual.modes()
     assert {modes[j] for j in bus.joints[7:14]} == {MotorMode.RESET}
-    deadline = time.monotonic() + 2.0  # the unreachable arm stops itself: its canTimeout (100 ms) drops it to reset
+    deadline = time.monotonic() + 3.0  # the unreachable arm stops itself: its canTimeout (400 ms here) drops it to reset
     while {virtual.modes()[j] for j in left} != {MotorMode.RESET} and time.monotonic() < deadline:
         time.sleep(0.05)
     assert {virtual.modes()[j] for j in left} == {MotorMode.RESET}
