@@ -96,9 +96,9 @@ class SafetyConfig:
     workspace_low: tuple[float, float, float] = (-0.10, -0.65, 0.01)  # m, world frame: box for both ee frames
     workspace_high: tuple[float, float, float] = (0.65, 0.65, 0.60)
     collision_margin: float = 0.003  # m: geometries closer than this count as colliding
-    # IK budgets per check, which bound its time (a chunk driven into a collision used to need 50 solves):
-    # collision-avoiding solves (~2 ms each on a desktop core; past the budget: brake, stop short or reject)
-    # and plain ones (~0.1 ms: far-past-limit targets, past the budget clamped; workspace repairs, braked).
+    # IK budgets per check, which bound its time: collision-avoiding solves (the costly kind; past the budget: brake,
+    # stop short or reject) and plain ones (cheap: far-past-limit targets, past the budget clamped; workspace repairs,
+    # braked). The check's time per chunk: BENCHMARKS.md.
     max_collision_projections: int = 4
     max_plain_projections: int = 24
 
@@ -370,7 +370,7 @@ class SafetyLayer:
         colliding, ee = self.collisions.check(target)
         fixed, how, pairs = None, "braked", ""
         if self._budget_left(avoid=colliding):
-            if colliding:  # named only where IK runs: listing them costs 0.1 ms, too much for every braked target
+            if colliding:  # named only where IK runs: listing them is too costly for every braked target
                 pairs = ": " + ", ".join(self.collisions.colliding_pairs(target))
             poses = self.robot.ee_poses(wanted, self._data)
             poses[:, :3, 3] = np.clip(poses[:, :3, 3], self.workspace_low, self.workspace_high)
