@@ -170,12 +170,14 @@ def test_the_signed_form_folds_into_int8_weights(tokens_bundle, tmp_path):
 
 
 def test_each_exact_form_gives_bit_identical_actions(tokens_bundle, measured):
-    """Every form this CPU computes exactly, forced in turn, gives the same actions, bit for bit."""
+    """Every form this CPU computes exactly, forced in turn, gives the same actions, bit for bit; a form it does not
+    compute exactly (u8 x s8 on AVX2 without VNNI) is refused when forced and never picked."""
     exact = [form for form in kernel_forms.FORMS if _exact(form, measured)]
     assert kernel_forms.UNSIGNED in exact
-    if len(exact) == 1:
-        error = measured["products"][integer_kernels.SIGNED_PRODUCT]["max_abs_error"]
-        pytest.skip(f"u8 x s8 is not exact on this CPU (probe: max error {error}): one exact form, nothing to compare")
+    for form in set(kernel_forms.FORMS) - set(exact):
+        with pytest.raises(ConfigError, match=f"does not compute {kernel_forms.FORMS[form]} exactly"):
+            Policy.load(tokens_bundle, integer_form=form, integer_probe=measured)
+        assert Policy.load(tokens_bundle, integer_probe=measured).integer_form.form != form
     policies = {form: Policy.load(tokens_bundle, integer_form=form, integer_probe=measured) for form in exact}
     assert {form: p.integer_form.form for form, p in policies.items()} == {form: form for form in exact}
     ref = policies[kernel_forms.UNSIGNED]

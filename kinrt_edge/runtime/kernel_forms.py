@@ -5,7 +5,7 @@ far loads unchanged, and the CPUs without VNNI need no rewrite at all). At load 
 integer_kernels.py, the form this CPU computes exactly and fastest:
 
   unsigned  u8 x u8, weights as stored (zero point 128): exact everywhere MLAS runs.
-  signed    u8 x s8, weights w - 128 as int8 (zero point 0): exact and ~2x faster where u8 x s8 runs on VNNI or AMX;
+  signed    u8 x s8, weights w - 128 as int8 (zero point 0): exact and faster where u8 x s8 runs on VNNI or AMX;
             inexact (saturated int16 pair sums) on AVX2 without VNNI, so it is never picked, nor forced, there.
 
 The signed form is the stored graph rewritten in memory before its session is made: each MatMulIntegerToFloat's
