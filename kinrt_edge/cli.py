@@ -37,6 +37,7 @@ from kinrt_edge.core.api_key import API_KEY_ENV
 from kinrt_edge.core.errors import BundleError, KinRTError
 from kinrt_edge.core.tasks import TASK_NAMES
 from kinrt_edge.runtime.chunk_execution import ChunkExecution
+from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S, MIB
 
 app = typer.Typer(
     add_completion=False, no_args_is_help=True, help="kinrt-edge: export, verify, run and benchmark KinRT policies on the DIYRobot."
@@ -372,11 +373,21 @@ def serve_cmd(
         help="Clients must give this key: openpi's header 'Authorization: Api-Key KEY' (openpi-client's api_key=), or the "
         'TCP protocol\'s first message {"cmd": "auth", "api_key": KEY}.',
     ),
+    max_message_mib: float = typer.Option(
+        DEFAULT_MAX_MESSAGE_BYTES / MIB, min=0.0625, help="Largest request in MiB; a larger one is refused at its header."
+    ),
+    read_mib_per_s: float = typer.Option(
+        DEFAULT_READ_BYTES_PER_S / MIB,
+        min=0.0625,
+        help="MiB per second the server reads from one client past one largest request; a faster client is slowed, so "
+        "no client can keep the server busy receiving.",
+    ),
 ):
     """Serve a policy to remote robots: openpi's websocket protocol (an unmodified openpi-client works) or the DIYRobot's TCP one."""
     from kinrt_edge.serving.serve import ServeOptions, serve
 
-    options = ServeOptions(host=host, port=port, protocol=protocol, units=units, motors=motors, threads=threads, api_key=api_key)
+    limits = {"max_message_bytes": int(max_message_mib * MIB), "read_bytes_per_s": read_mib_per_s * MIB}
+    options = ServeOptions(host=host, port=port, protocol=protocol, units=units, motors=motors, threads=threads, api_key=api_key, **limits)
     serve(bundle, options, console)
 
 

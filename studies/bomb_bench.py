@@ -31,6 +31,8 @@ import cv2
 import numpy as np
 from rich.console import Console
 from rich.table import Table
+from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
 from websockets.sync.client import connect
 
 from kinrt_edge.core.fsio import write_json
@@ -145,6 +147,7 @@ class TcpClient:
 
 class WebsocketClient:
     def __init__(self, port: int):
+        self.port = port
         self.ws = connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None, proxy=None, open_timeout=60, legacy=True)
         unpackb(self.ws.recv(timeout=60))  # the metadata
 
@@ -161,7 +164,13 @@ class WebsocketClient:
         return isinstance(self.ask_raw(packb(obs)), dict)
 
     def refused(self, bomb: bytes) -> bool:
-        reply = self.ask_raw(bomb)
+        """An error frame, or the close a message over the size limit gets (1009, "message too big", or the connection
+        reset while the message was still being sent; then reconnect)."""
+        try:
+            reply = self.ask_raw(bomb)
+        except ConnectionClosed as closed:
+            self.__init__(self.port)
+            return closed.rcvd is None or closed.rcvd.code == CloseCode.MESSAGE_TOO_BIG
         return isinstance(reply, str) and reply.startswith("error: ")
 
     def close(self) -> None:

@@ -14,10 +14,11 @@ from kinrt_edge.core.api_key import API_KEY_ENV, check_api_key
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.policy import Policy
+from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S
 from kinrt_edge.serving.server_loop import serve_forever
 from kinrt_edge.serving.service import PolicyService
 from kinrt_edge.serving.tcp_server import TcpPolicyServer
-from kinrt_edge.serving.websocket_server import DEFAULT_MAX_MESSAGE_BYTES, WebsocketPolicyServer
+from kinrt_edge.serving.websocket_server import WebsocketPolicyServer
 
 PROTOCOLS = {"openpi": WebsocketPolicyServer, "diyrobot-tcp": TcpPolicyServer}
 
@@ -30,7 +31,8 @@ class ServeOptions:
     units: str = "rad"  # the client's (kinrt_edge/core/units.py); the bundle's own are converted to and from them
     motors: Path | None = None  # the motor table whose gripper scale maps travel <-> motor angle (None: the shipped one)
     threads: int | None = None
-    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES  # larger messages are refused at their header (read_budget.py)
+    read_bytes_per_s: float = DEFAULT_READ_BYTES_PER_S  # what one connection may make the server read
     api_key: str | None = None  # clients must give it (kinrt_edge/core/api_key.py); None: anyone who reaches the port
 
 
@@ -48,7 +50,8 @@ def make_server(policy, options: ServeOptions):
         raise ConfigError(f"--protocol {options.protocol}: choose {' or '.join(PROTOCOLS)}")
     table = None if options.motors is None else MotorTable.load(options.motors)  # only its gripper scales are read
     api_key = check_api_key(options.api_key)
-    return PROTOCOLS[options.protocol](PolicyService(policy, options.units, table), options.max_message_bytes, api_key)
+    service = PolicyService(policy, options.units, table)
+    return PROTOCOLS[options.protocol](service, options.max_message_bytes, api_key, options.read_bytes_per_s)
 
 
 def serve(bundle: Path | None, options: ServeOptions, console: Console) -> None:

@@ -2,7 +2,8 @@
 
 Every request gets one reply, in order; a bad request gets ``{"ok": false, "error": ...}`` and the connection goes
 on. A frame longer than ``max_message_bytes`` gets its error reply as soon as its header is read; its body is then
-read and dropped piece by piece (never held), so the stream stays in step and the connection goes on. Each connection decodes and checks its messages in a thread of its own
+read and dropped piece by piece (never held), so the stream stays in step and the connection goes on. Every body,
+served or dropped, is read within the connection's byte rate (``read_budget``). Each connection decodes and checks its messages in a thread of its own
 (the event loop only moves bytes), so a message that is slow to refuse delays only its own connection; the inference
 worker gets only checked requests.
 
@@ -22,9 +23,9 @@ from concurrent.futures import ThreadPoolExecutor
 from kinrt_edge.core.api_key import key_matches
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.serving.diyrobot_wire import HEADER, decode_observation, frame, parse_message
+from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S, ReadBudget
 from kinrt_edge.serving.request import Request
 from kinrt_edge.serving.service import PolicyService, RequestError
-from kinrt_edge.serving.websocket_server import DEFAULT_MAX_MESSAGE_BYTES
 
 log = logging.getLogger("kinrt_edge.serving")
 AUTH_MESSAGE_BYTES = 64 << 10  # a client that has not given the key cannot make the server read more than this
@@ -46,8 +47,15 @@ async def _discard(reader: asyncio.StreamReader, length: int) -> None:
 class TcpPolicyServer:
     protocol = "diyrobot-tcp"
 
-    def __init__(self, service: PolicyService, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, api_key: str | None = None):
+    def __init__(
+        self,
+        service: PolicyService,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        api_key: str | None = None,
+        read_bytes_per_s: float = DEFAULT_READ_BYTES_PER_S,
+    ):
         self.service, self.max_message_bytes, self.api_key = service, max_message_bytes, api_key
+        self.read_bytes_per_s = read_bytes_per_s
         self._server: asyncio.Server | None = None
         self._writers: set[asyncio.StreamWriter] = set()
 
@@ -98,6 +106,7 @@ class TcpPolicyServer:
         loop = asyncio.get_running_loop()
         prev_total_ms = None
         authenticated = self.api_key is None
+        budget = ReadBudget(self.read_bytes_per_s, burst=self.max_message_bytes + HEADER.size)
         try:
             while True:
                 try:
@@ -114,8 +123,10 @@ class TcpPolicyServer:
                         return
                     writer.write(frame({"ok": False, "error": f"{error}; send smaller frames (the connection goes on)"}))
                     await writer.drain()
+                    await budget.spend(HEADER.size + length)  # over one burst already: a refusal's cost
                     await _discard(reader, length)
                     continue
+                await budget.spend(HEADER.size + length)
                 body = await reader.readexactly(length)
                 if not authenticated:
                     authenticated = self._gives_the_key(body)
@@ -138,6 +149,8 @@ class TcpPolicyServer:
                 await writer.drain()
                 if "server_timing" in reply:
                     prev_total_ms = (time.perf_counter() - start) * 1e3
+                if reply["ok"] is False:
+                    await asyncio.sleep(budget.refuse())
         except (ConnectionError, asyncio.IncompleteReadError) as err:
             log.info("client disconnected (%s)", err)
         finally:

@@ -9,8 +9,10 @@ With an API key (``serve --api-key``, kinrt_edge/core/api_key.py) a handshake wi
 
 A request that cannot be served is answered with one text frame ``"error: <what is wrong>"`` (openpi-client raises it
 as a RuntimeError) and the connection stays open for the next one; openpi's own server closes it instead. A message
-above ``max_message_bytes`` is refused by the websocket layer itself: the connection is closed with code 1009
-("message too big") and the server goes on. Each connection decodes and checks its messages in a thread of its
+above ``max_message_bytes`` is refused by the websocket layer itself at its frame header: the connection is closed
+with code 1009 ("message too big"), the rest of the message left unread, and the server goes on. Each connection reads within its byte rate (``read_budget``): the
+next message is taken only when the rate allows, and the websocket layer holds at most one message unread, so a
+faster client waits with its bytes in its own socket. Each connection decodes and checks its messages in a thread of its
 own, so a message that is slow to refuse delays only its own connection; the inference worker gets only checked
 requests.
 """
@@ -25,28 +27,61 @@ from concurrent.futures import ThreadPoolExecutor
 
 import websockets
 from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.frames import CloseCode
 
 from kinrt_edge.core.api_key import SCHEME, authorization_matches
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
+from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S, ReadBudget
 from kinrt_edge.serving.request import Request
 from kinrt_edge.serving.service import PolicyService, RequestError
 
 log = logging.getLogger("kinrt_edge.serving")
-DEFAULT_MAX_MESSAGE_BYTES = 64 << 20  # four 640x480 cameras in a request are under 4 MiB
+CLOSE_FRAME_GRACE_S = 5.0  # a refused client's time to read its close frame (1009) before the connection is dropped
+
+
+class _Connection(ServerConnection):
+    """A connection that stops reading once it has refused a message as too big. websockets would read and drop the
+    rest of it (megabytes, at the client's speed) until the client closes; this one leaves it unread, gives the client
+    a moment to read the close frame (1009), then drops the connection."""
+
+    refused_at: float | None = None
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        sent = self.protocol.close_sent
+        if self.refused_at is None and sent is not None and sent.code == CloseCode.MESSAGE_TOO_BIG:
+            self.refused_at = self.loop.time()
+            self.recv_messages.resume = lambda: None  # its queue of messages draining must not resume the reading
+            self.transport.pause_reading()
+            self.loop.call_later(CLOSE_FRAME_GRACE_S, self.transport.abort)
 
 
 class WebsocketPolicyServer:
     protocol = "openpi"
 
-    def __init__(self, service: PolicyService, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, api_key: str | None = None):
+    def __init__(
+        self,
+        service: PolicyService,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        api_key: str | None = None,
+        read_bytes_per_s: float = DEFAULT_READ_BYTES_PER_S,
+    ):
         self.service, self.max_message_bytes, self.api_key = service, max_message_bytes, api_key
+        self.read_bytes_per_s = read_bytes_per_s
         self._server: Server | None = None
 
     async def start(self, host: str, port: int) -> int:
         """Listen; returns the port (0 picks a free one)."""
         self._server = await serve(
-            self._handle, host, port, compression=None, max_size=self.max_message_bytes, process_request=self._process_request
+            self._handle,
+            host,
+            port,
+            compression=None,
+            max_size=self.max_message_bytes,
+            max_queue=1,
+            create_connection=_Connection,  # reading pauses while a message waits unread: the byte rate reaches the socket
+            process_request=self._process_request,
         )
         return self._server.sockets[0].getsockname()[1]
 
@@ -78,19 +113,25 @@ class WebsocketPolicyServer:
         decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-decode")
         loop = asyncio.get_running_loop()
         prev_total_ms = None
+        budget, wait = ReadBudget(self.read_bytes_per_s, burst=self.max_message_bytes), 0.0
         try:
             await ws.send(packb(self.service.metadata))
             while True:
+                if wait > 0:  # the last message's bytes, at the connection's rate, before the next is taken
+                    await asyncio.sleep(wait)
                 message = await ws.recv()
                 start = time.perf_counter()
+                wait = budget.delay_for(len(message))
                 try:
                     reply = await self.service.infer_async(await loop.run_in_executor(decoder, self._decode, message))
                 except (ObservationError, RequestError) as err:
                     await ws.send(f"error: {err}")
+                    wait = budget.refuse()
                     continue
                 except Exception as err:  # a message no check foresaw: one error reply, the connection goes on
                     log.exception("message failed")
                     await ws.send(f"error: internal error on this message ({type(err).__name__}); the connection goes on")
+                    wait = budget.refuse()
                     continue
                 if prev_total_ms is not None:  # openpi's figure: the previous request, receive to sent
                     reply["server_timing"]["prev_total_ms"] = prev_total_ms

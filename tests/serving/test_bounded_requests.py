@@ -1,6 +1,7 @@
 """Bombs sent to `kinrt-edge serve` on the loopback: each is refused by its header, shape or size before
-anything is decoded, with one error reply; its connection and the server go on, and a request being checked delays no
-other client. The bombs are the benchmark's (studies/bomb_bench.py)."""
+anything is decoded, with one error reply; its connection and the server go on, a request being checked delays no
+other client, and a client sending fast is read no faster than its byte rate. The bombs are the benchmark's
+(studies/bomb_bench.py)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,12 @@ import base64
 import json
 import os
 import threading
+import time
 
 import cv2
 import numpy as np
 import pytest
+import websockets
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from serving_helpers import serving
@@ -23,6 +26,7 @@ from kinrt_edge.serving import tcp_server, websocket_server
 from kinrt_edge.serving.diyrobot_wire import HEADER, frame
 from kinrt_edge.serving.image_header import image_size
 from kinrt_edge.serving.json_bounds import LONG_STRING, MAX_JSON_DEPTH, check_json_bounds, loads_bounded
+from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, ReadBudget
 from studies.bomb_bench import CLIENTS, good_obs, jpeg_bomb, openpi_bombs, png_bomb, tcp_bombs
 
 TCP_REFUSALS = {
@@ -102,18 +106,77 @@ def _refused_each(protocol: str, bombs: dict, refusals: dict, port: int, obs: di
         client.close()
 
 
+# A server that takes the 57 MiB bombs in (a user may raise --max-message-mib), so the checks behind the size limit
+# are the ones refusing them, and fast enough that refusals do not wait for the byte rate.
+CHECKS_ONLY = {"max_message_bytes": 64 << 20, "read_bytes_per_s": float(1 << 40)}
+
+
 def test_tcp_bombs_each_get_one_error_reply_and_the_connection_goes_on(tiny_policy):
     obs = good_obs(tiny_policy)
     body = b'{"cmd": "ping", "x": ' + b"[" * (MAX_JSON_DEPTH + 1) + b"]" * (MAX_JSON_DEPTH + 1) + b"}"
     bombs = tcp_bombs(obs) | {"JSON 33 deep": HEADER.pack(len(body)) + body}
-    with serving(tiny_policy, protocol="diyrobot-tcp") as port:
+    with serving(tiny_policy, protocol="diyrobot-tcp", **CHECKS_ONLY) as port:
         _refused_each("diyrobot-tcp", bombs, TCP_REFUSALS | {"JSON 33 deep": "nests deeper than 32"}, port, obs)
 
 
 def test_openpi_bombs_each_get_one_error_reply_and_the_connection_goes_on(tiny_policy):
     obs = good_obs(tiny_policy)
-    with serving(tiny_policy) as port:
+    with serving(tiny_policy, **CHECKS_ONLY) as port:
         _refused_each("openpi", openpi_bombs(obs), OPENPI_REFUSALS, port, obs)
+
+
+@pytest.mark.parametrize("protocol", ["diyrobot-tcp", "openpi"])
+def test_by_default_the_57_mib_bombs_are_refused_at_their_header(tiny_policy, protocol):
+    """Over the default size limit: the TCP protocol answers at the header and its connection goes on; the websocket
+    one closes the connection with 1009 ("message too big"), as websockets does; the server serves the next client."""
+    obs = good_obs(tiny_policy)
+    bomb = (tcp_bombs if protocol == "diyrobot-tcp" else openpi_bombs)(obs)["57 MiB list as state"]
+    assert len(bomb) > DEFAULT_MAX_MESSAGE_BYTES
+    with serving(tiny_policy, protocol=protocol) as port:
+        client = CLIENTS[protocol](port)
+        try:
+            if protocol == "diyrobot-tcp":
+                reply = client.ask_raw(bomb)
+                assert reply["ok"] is False and f"over this server's limit of {DEFAULT_MAX_MESSAGE_BYTES}" in reply["error"]
+                assert client.ping() and client.infer(obs)  # the same connection
+            else:
+                with pytest.raises(websockets.ConnectionClosed) as closed:
+                    client.ask_raw(bomb)
+                assert closed.value.rcvd is not None and closed.value.rcvd.code == 1009
+        finally:
+            client.close()
+        other = CLIENTS[protocol](port)
+        assert other.ping() and other.infer(obs)
+        other.close()
+
+
+def test_a_read_budget_spends_its_burst_at_once_then_waits_for_the_rate():
+    budget = ReadBudget(bytes_per_s=1 << 20, burst=1 << 18)
+    assert budget.delay_for(1 << 17) == 0 and budget.delay_for(1 << 17) == 0  # one burst, read at once
+    assert 0.45 < budget.delay_for(1 << 19) <= 0.5  # half a MiB past it, at 1 MiB/s (time passes: never more)
+    assert budget.refuse() > 0.7  # a refused message costs a whole burst more
+    for rate, burst in ((0, 1), (1, 0), (-1, 5)):
+        with pytest.raises(ValueError, match="positive rate and burst"):
+            ReadBudget(rate, burst)
+
+
+@pytest.mark.parametrize("protocol", ["diyrobot-tcp", "openpi"])
+def test_a_client_sending_refused_messages_back_to_back_is_slowed_to_its_byte_rate(tiny_policy, protocol):
+    """Each refused message costs its connection one burst (256 KiB at 2 MiB/s: 1/8 s), so 6 back to back take at
+    least 5/8 s however fast the client and the machine; another client is served all the while."""
+    obs = good_obs(tiny_policy)
+    bad = frame({"cmd": "predict"}) if protocol == "diyrobot-tcp" else b"\xc1"  # no obs / not msgpack
+    with serving(tiny_policy, protocol=protocol, max_message_bytes=1 << 18, read_bytes_per_s=2.0 * (1 << 20)) as port:
+        fast, other = CLIENTS[protocol](port), CLIENTS[protocol](port)
+        try:
+            start = time.perf_counter()
+            for _ in range(6):
+                assert fast.refused(bad)
+            assert time.perf_counter() - start >= 5 / 8
+            assert other.ping() and other.infer(obs)
+        finally:
+            fast.close()
+            other.close()
 
 
 class Gate:
