@@ -6,7 +6,8 @@ round trip with two bomb clients sending bombs all the while, against the same c
 The bombs: a 390 KB PNG that decodes to 20000 x 20000 pixels, a JPEG whose header says as much,
 a 57 MiB list of numbers as ``state``, JSON nested 50,000 deep, 56 MiB of base64 as ``state``, shapes ``[0, 2**70]`` and of 70 dimensions (diyrobot-tcp);
 the same list, a 50,000-deep msgpack, an array of 70 dimensions and one of 20000 x 20000 pixels declared (openpi). The
-server runs in this process as ``serve`` runs it, the probe (ping, then one inference, ``--requests`` times) on a
+server runs in this process as ``serve`` runs it (its defaults: a 16 MiB message limit, so the 57 MiB bombs are
+refused at their header, and 32 MiB/s per connection), the probe (ping, then one inference, ``--requests`` times) on a
 thread, the two bomb clients in processes of their own, each sending its bombs one after another, all the while. Targets: ping under 100 ms, inference p99 within 2x idle.
 
 ``--split-cores`` gives the server (its event loop, decoding threads and ONNX Runtime's threads) one half of this
@@ -40,6 +41,7 @@ from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
 from kinrt_edge.runtime.policy import Policy
 from kinrt_edge.serving.diyrobot_wire import HEADER, encode_array, frame
+from kinrt_edge.serving.read_budget import MIB
 from kinrt_edge.serving.serve import ServeOptions, make_server
 from kinrt_edge.serving.server_loop import BackgroundServer
 
@@ -211,10 +213,10 @@ def _bomber(protocol: str, port: int, obs: dict, offset: int, stop, refused, not
         client.close()
 
 
-def run_protocol(policy: Policy, protocol: str, requests: int, client_cores: set[int] | None = None) -> dict:
+def run_protocol(policy: Policy, protocol: str, requests: int, client_cores: set[int] | None = None, limits: dict | None = None) -> dict:
     obs = good_obs(policy)
     bombs = tcp_bombs(obs) if protocol == "diyrobot-tcp" else openpi_bombs(obs)
-    server = make_server(policy, ServeOptions(host="127.0.0.1", port=0, protocol=protocol))
+    server = make_server(policy, ServeOptions(host="127.0.0.1", port=0, protocol=protocol, **(limits or {})))
     cls = CLIENTS[protocol]
     try:
         with BackgroundServer(server) as running:
@@ -248,7 +250,10 @@ def run_protocol(policy: Policy, protocol: str, requests: int, client_cores: set
     return {"bombs": list(bombs), "idle": idle, "two_bombers": loaded, "refused": refused.value, "not_refused": not_refused.value}
 
 
-def run(bundle: Path | None, protocols: tuple[str, ...], requests: int, threads: int, split_cores: bool = False) -> dict:
+def run(
+    bundle: Path | None, protocols: tuple[str, ...], requests: int, threads: int, split_cores: bool = False, limits: dict | None = None
+) -> dict:
+    """``limits``: ServeOptions' ``max_message_bytes`` and ``read_bytes_per_s`` (default: serve's)."""
     bundle_dir = resolve_bundle(bundle)
     cores = sorted(os.sched_getaffinity(0))
     server_cores, client_cores = (set(cores[: len(cores) // 2]), set(cores[len(cores) // 2 :])) if split_cores else (set(cores), None)
@@ -264,7 +269,8 @@ def run(bundle: Path | None, protocols: tuple[str, ...], requests: int, threads:
             "server_cores": sorted(server_cores),
             "client_cores": sorted(client_cores) if client_cores else None,
             "requests": requests,
-            "protocols": {p: run_protocol(policy, p, requests, client_cores) for p in protocols},
+            "limits": limits or {},
+            "protocols": {p: run_protocol(policy, p, requests, client_cores, limits) for p in protocols},
         }
     finally:
         os.sched_setaffinity(0, cores)
@@ -274,7 +280,8 @@ def print_report(report: dict, console: Console) -> None:
     table = Table(
         title=f"serve under bombs, {report['bundle']} ({report['threads']} ORT threads, {report['cores']} cores, loopback, "
         f"{report['requests']} pings and inferences each"
-        + (f"; server on CPUs {report['server_cores']}, clients on {report['client_cores']})" if report["client_cores"] else ")")
+        + (f"; server on CPUs {report['server_cores']}, clients on {report['client_cores']}" if report["client_cores"] else "")
+        + (f"; {report['limits']})" if report.get("limits") else ")")
     )
     for column in ("protocol", "probe", "ping p50 ms", "ping max ms", "infer p50 ms", "infer p99 ms", "p99 / idle", "bombs refused"):
         table.add_column(column, justify="left" if column in ("protocol", "probe") else "right")
@@ -307,10 +314,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--requests", type=int, default=50, help="pings and inferences of the probe client, each phase")
     parser.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1), help="ONNX Runtime intra-op threads")
     parser.add_argument("--split-cores", action="store_true", help="server on one half of the CPUs, clients on the other")
+    parser.add_argument("--max-message-mib", type=float, default=None, help="the server's message limit (default: serve's)")
+    parser.add_argument("--read-mib-per-s", type=float, default=None, help="the server's byte rate per connection (default: serve's)")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = parser.parse_args(argv)
     protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
-    report = run(args.bundle, protocols, args.requests, args.threads, args.split_cores)
+    limits = {}
+    if args.max_message_mib is not None:
+        limits["max_message_bytes"] = int(args.max_message_mib * MIB)
+    if args.read_mib_per_s is not None:
+        limits["read_bytes_per_s"] = args.read_mib_per_s * MIB
+    report = run(args.bundle, protocols, args.requests, args.threads, args.split_cores, limits)
     print_report(report, Console())
     if args.json:
         write_json(args.json, report)

@@ -20,6 +20,7 @@ requests.
 from __future__ import annotations
 
 import asyncio
+import functools
 import http
 import logging
 import time
@@ -37,24 +38,35 @@ from kinrt_edge.serving.request import Request
 from kinrt_edge.serving.service import PolicyService, RequestError
 
 log = logging.getLogger("kinrt_edge.serving")
-CLOSE_FRAME_GRACE_S = 5.0  # a refused client's time to read its close frame (1009) before the connection is dropped
+DRAIN_LIMIT_S = 10.0  # how long the rest of a message refused as too big is read before its connection is dropped
 
 
 class _Connection(ServerConnection):
-    """A connection that stops reading once it has refused a message as too big. websockets would read and drop the
-    rest of it (megabytes, at the client's speed) until the client closes; this one leaves it unread, gives the client
-    a moment to read the close frame (1009), then drops the connection."""
+    """A connection that reads the rest of a message it refused as too big at its byte rate, not at the client's
+    speed: websockets reads and drops that rest until the client closes, and the client (openpi-client, websockets'
+    own) reads the close frame (1009) only once its send is done. Past ``DRAIN_LIMIT_S`` the connection is dropped."""
 
-    refused_at: float | None = None
+    def __init__(self, *args, drain_bytes_per_s: float, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.drain_bytes_per_s, self.refused_at = drain_bytes_per_s, None
 
     def data_received(self, data: bytes) -> None:
         super().data_received(data)
         sent = self.protocol.close_sent
-        if self.refused_at is None and sent is not None and sent.code == CloseCode.MESSAGE_TOO_BIG:
+        if sent is None or sent.code != CloseCode.MESSAGE_TOO_BIG or self.transport.is_closing():
+            return
+        if self.refused_at is None:
             self.refused_at = self.loop.time()
-            self.recv_messages.resume = lambda: None  # its queue of messages draining must not resume the reading
-            self.transport.pause_reading()
-            self.loop.call_later(CLOSE_FRAME_GRACE_S, self.transport.abort)
+            self.recv_messages.resume = lambda: None  # only the drain below resumes the reading from now on
+        if self.loop.time() - self.refused_at > DRAIN_LIMIT_S:
+            self.transport.abort()
+            return
+        self.transport.pause_reading()
+        self.loop.call_later(len(data) / self.drain_bytes_per_s, self._resume_drain)
+
+    def _resume_drain(self) -> None:
+        if not self.transport.is_closing():
+            self.transport.resume_reading()
 
 
 class WebsocketPolicyServer:
@@ -80,7 +92,9 @@ class WebsocketPolicyServer:
             compression=None,
             max_size=self.max_message_bytes,
             max_queue=1,
-            create_connection=_Connection,  # reading pauses while a message waits unread: the byte rate reaches the socket
+            create_connection=functools.partial(
+                _Connection, drain_bytes_per_s=self.read_bytes_per_s
+            ),  # reading pauses while a message waits unread: the byte rate reaches the socket
             process_request=self._process_request,
         )
         return self._server.sockets[0].getsockname()[1]

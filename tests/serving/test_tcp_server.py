@@ -129,7 +129,7 @@ def test_bad_messages_each_get_an_error_reply_and_the_server_goes_on(tiny_policy
         ),
         (frame({"cmd": "predict", "obs": good | {"state": encode_array(np.zeros(2_000_000, np.float32))}}), "got (2000000,)"),
     ]
-    with serving(tiny_policy, protocol="diyrobot-tcp", max_message_bytes=16 << 20) as port:
+    with serving(tiny_policy, protocol="diyrobot-tcp", max_message_bytes=16 << 20, read_bytes_per_s=float(1 << 40)) as port:
         client = TcpClient(port)
         for raw, match in bad:
             client.send_raw(raw)

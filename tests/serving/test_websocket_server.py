@@ -137,7 +137,7 @@ def _bad_requests(policy) -> list[tuple[object, str]]:
         (packb(good | {"state": np.zeros(14, np.int32)}), "state: expected a float array of shape (14,), got int32"),
         (packb(good | {"state": np.full(14, np.nan, np.float32)}), "state: holds NaN"),
         (packb(good | {"state": ["a"] * 14}), "state: expected numbers"),
-        (packb(good | {"state": np.zeros(5_000_000, np.float32)}), "state: expected shape (14,), got (5000000,)"),  # 20 MB
+        (packb(good | {"state": np.zeros(2_000_000, np.float32)}), "state: expected shape (14,), got (2000000,)"),  # 8 MB
         (packb(good | {"prompt": 3}), "prompt: expected the instruction as non-empty text, got int"),
         (packb(good | {"prompt": "   "}), "prompt: expected the instruction as non-empty text"),
         (packb(good | {"prompt": "word " * 400}), "prompt"),  # longer than the policy's tokens
@@ -159,7 +159,7 @@ def _bad_requests(policy) -> list[tuple[object, str]]:
 
 def test_bad_requests_each_get_an_error_and_the_connection_goes_on(tiny_policy):
     bad = _bad_requests(tiny_policy)
-    with serving(tiny_policy) as port:
+    with serving(tiny_policy, read_bytes_per_s=float(1 << 40)) as port:  # the checks, not the byte rate
         ws, _ = client(port)
         for request, match in bad:
             reply = ask(ws, request)
