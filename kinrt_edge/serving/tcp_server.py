@@ -3,7 +3,7 @@
 Every request gets one reply, in order; a bad request gets ``{"ok": false, "error": ...}`` and the connection goes
 on. A frame longer than ``max_message_bytes`` gets its error reply as soon as its header is read; its body is then
 read and dropped piece by piece (never held), so the stream stays in step and the connection goes on. Every body,
-served or dropped, is read within the connection's byte rate (``read_budget``). Each connection decodes and checks its messages in a thread of its own
+served or dropped, is read piece by piece within the connection's byte rate (``read_budget``). Each connection decodes and checks its messages in a thread of its own
 (the event loop only moves bytes), so a message that is slow to refuse delays only its own connection; the inference
 worker gets only checked requests.
 
@@ -23,7 +23,7 @@ from concurrent.futures import ThreadPoolExecutor
 from kinrt_edge.core.api_key import key_matches
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.serving.diyrobot_wire import HEADER, decode_observation, frame, parse_message
-from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S, ReadBudget
+from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S, READ_PIECE, ReadBudget, read_burst
 from kinrt_edge.serving.request import Request
 from kinrt_edge.serving.service import PolicyService, RequestError
 
@@ -32,16 +32,19 @@ AUTH_MESSAGE_BYTES = 64 << 10  # a client that has not given the key cannot make
 NEEDS_KEY = 'this server needs its API key: send {"cmd": "auth", "api_key": "..."} first'
 
 
-DISCARD_PIECE = 1 << 16
-
-
-async def _discard(reader: asyncio.StreamReader, length: int) -> None:
-    """Read and drop ``length`` bytes, a piece at a time: an oversized body costs its connection time, not memory."""
+async def _read_paced(reader: asyncio.StreamReader, length: int, budget: ReadBudget, keep: bool = True) -> bytes:
+    """``length`` bytes, a piece at a time within the connection's byte rate; with ``keep=False`` each piece is dropped
+    as it comes (an oversized body costs its connection time, not the server's memory)."""
+    pieces = []
     while length > 0:
-        piece = await reader.read(min(length, DISCARD_PIECE))
+        piece = await reader.read(min(length, READ_PIECE))
         if not piece:
             raise asyncio.IncompleteReadError(b"", length)
+        await budget.spend(len(piece))
+        if keep:
+            pieces.append(piece)
         length -= len(piece)
+    return b"".join(pieces)
 
 
 class TcpPolicyServer:
@@ -106,7 +109,7 @@ class TcpPolicyServer:
         loop = asyncio.get_running_loop()
         prev_total_ms = None
         authenticated = self.api_key is None
-        budget = ReadBudget(self.read_bytes_per_s, burst=self.max_message_bytes + HEADER.size)
+        budget = ReadBudget(self.read_bytes_per_s, read_burst(self.max_message_bytes))
         try:
             while True:
                 try:
@@ -123,11 +126,9 @@ class TcpPolicyServer:
                         return
                     writer.write(frame({"ok": False, "error": f"{error}; send smaller frames (the connection goes on)"}))
                     await writer.drain()
-                    await budget.spend(HEADER.size + length)  # over one burst already: a refusal's cost
-                    await _discard(reader, length)
+                    await _read_paced(reader, length, budget, keep=False)
                     continue
-                await budget.spend(HEADER.size + length)
-                body = await reader.readexactly(length)
+                body = await _read_paced(reader, length, budget)
                 if not authenticated:
                     authenticated = self._gives_the_key(body)
                     writer.write(frame({"ok": True} if authenticated else {"ok": False, "error": f"{NEEDS_KEY}; closing"}))

@@ -10,9 +10,9 @@ With an API key (``serve --api-key``, kinrt_edge/core/api_key.py) a handshake wi
 A request that cannot be served is answered with one text frame ``"error: <what is wrong>"`` (openpi-client raises it
 as a RuntimeError) and the connection stays open for the next one; openpi's own server closes it instead. A message
 above ``max_message_bytes`` is refused by the websocket layer itself at its frame header: the connection is closed
-with code 1009 ("message too big"), the rest of the message left unread, and the server goes on. Each connection reads within its byte rate (``read_budget``): the
-next message is taken only when the rate allows, and the websocket layer holds at most one message unread, so a
-faster client waits with its bytes in its own socket. Each connection decodes and checks its messages in a thread of its
+with code 1009 ("message too big"), the rest of the message left unread, and the server goes on. Each connection reads within its byte rate (``read_budget``,
+``PacedConnection``), and the websocket layer holds at most one message unread, so a faster client waits with its
+bytes in its own socket. Each connection decodes and checks its messages in a thread of its
 own, so a message that is slow to refuse delays only its own connection; the inference worker gets only checked
 requests.
 """
@@ -20,7 +20,6 @@ requests.
 from __future__ import annotations
 
 import asyncio
-import functools
 import http
 import logging
 import time
@@ -33,7 +32,7 @@ from websockets.frames import CloseCode
 from kinrt_edge.core.api_key import SCHEME, authorization_matches
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
-from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S, ReadBudget
+from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S, ReadBudget, read_burst
 from kinrt_edge.serving.request import Request
 from kinrt_edge.serving.service import PolicyService, RequestError
 
@@ -41,31 +40,58 @@ log = logging.getLogger("kinrt_edge.serving")
 DRAIN_LIMIT_S = 10.0  # how long the rest of a message refused as too big is read before its connection is dropped
 
 
-class _Connection(ServerConnection):
-    """A connection that reads the rest of a message it refused as too big at its byte rate, not at the client's
-    speed: websockets reads and drops that rest until the client closes, and the client (openpi-client, websockets'
-    own) reads the close frame (1009) only once its send is done. Past ``DRAIN_LIMIT_S`` the connection is dropped."""
+class PacedConnection(ServerConnection):
+    """A websocket connection that reads within its byte rate (``read_budget``): after each piece the transport
+    delivers, reading pauses for as long as the budget is in debt, so a client that sends faster waits with its bytes
+    in its own socket. The rest of a message refused as too big is read the same way (websockets reads and drops it
+    until the client closes, and a client reads the close frame, 1009, only once its send is done); past
+    ``DRAIN_LIMIT_S`` that connection is dropped."""
 
-    def __init__(self, *args, drain_bytes_per_s: float, **kwargs):
+    def __init__(self, *args, budget: ReadBudget, **kwargs):
         super().__init__(*args, **kwargs)
-        self.drain_bytes_per_s, self.refused_at = drain_bytes_per_s, None
+        self.budget, self.refused_at = budget, None
+        self._queue_full = self._paced = False
+
+    def connection_made(self, transport) -> None:
+        super().connection_made(transport)
+        # websockets pauses reading while a message waits unread (max_queue); reading resumes only when neither the
+        # queue nor the budget holds it
+        self.recv_messages.pause, self.recv_messages.resume = self._hold_for_queue, self._release_for_queue
 
     def data_received(self, data: bytes) -> None:
         super().data_received(data)
+        if self.transport.is_closing():
+            return
         sent = self.protocol.close_sent
-        if sent is None or sent.code != CloseCode.MESSAGE_TOO_BIG or self.transport.is_closing():
-            return
-        if self.refused_at is None:
-            self.refused_at = self.loop.time()
-            self.recv_messages.resume = lambda: None  # only the drain below resumes the reading from now on
-        if self.loop.time() - self.refused_at > DRAIN_LIMIT_S:
-            self.transport.abort()
-            return
-        self.transport.pause_reading()
-        self.loop.call_later(len(data) / self.drain_bytes_per_s, self._resume_drain)
+        if sent is not None and sent.code == CloseCode.MESSAGE_TOO_BIG:
+            self.refused_at = self.refused_at or self.loop.time()
+            if self.loop.time() - self.refused_at > DRAIN_LIMIT_S:
+                self.transport.abort()
+                return
+        delay = self.budget.delay_for(len(data))
+        if delay > 0:
+            self._paced = True
+            self._apply()
+            self.loop.call_later(delay, self._end_pacing)
 
-    def _resume_drain(self) -> None:
-        if not self.transport.is_closing():
+    def _hold_for_queue(self) -> None:
+        self._queue_full = True
+        self._apply()
+
+    def _release_for_queue(self) -> None:
+        self._queue_full = False
+        self._apply()
+
+    def _end_pacing(self) -> None:
+        self._paced = False
+        self._apply()
+
+    def _apply(self) -> None:
+        if self.transport.is_closing():
+            return
+        if self._queue_full or self._paced:
+            self.transport.pause_reading()
+        else:
             self.transport.resume_reading()
 
 
@@ -91,13 +117,14 @@ class WebsocketPolicyServer:
             port,
             compression=None,
             max_size=self.max_message_bytes,
-            max_queue=1,
-            create_connection=functools.partial(
-                _Connection, drain_bytes_per_s=self.read_bytes_per_s
-            ),  # reading pauses while a message waits unread: the byte rate reaches the socket
+            max_queue=1,  # reading pauses while a message waits unread
+            create_connection=self._connection,  # reads within the connection's byte rate
             process_request=self._process_request,
         )
         return self._server.sockets[0].getsockname()[1]
+
+    def _connection(self, *args, **kwargs) -> PacedConnection:
+        return PacedConnection(*args, budget=ReadBudget(self.read_bytes_per_s, read_burst(self.max_message_bytes)), **kwargs)
 
     def _process_request(self, connection: ServerConnection, request):
         """Before the handshake: the health check, and the API key (None: go on with the handshake)."""
@@ -121,31 +148,27 @@ class WebsocketPolicyServer:
             raise RequestError("send the observation as a binary msgpack frame, not text")
         return self.service.prepare(unpackb(message))
 
-    async def _handle(self, ws: ServerConnection) -> None:
+    async def _handle(self, ws: PacedConnection) -> None:
         peer = ws.remote_address
         log.info("client %s connected", peer)
         decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-decode")
         loop = asyncio.get_running_loop()
         prev_total_ms = None
-        budget, wait = ReadBudget(self.read_bytes_per_s, burst=self.max_message_bytes), 0.0
         try:
             await ws.send(packb(self.service.metadata))
             while True:
-                if wait > 0:  # the last message's bytes, at the connection's rate, before the next is taken
-                    await asyncio.sleep(wait)
                 message = await ws.recv()
                 start = time.perf_counter()
-                wait = budget.delay_for(len(message))
                 try:
                     reply = await self.service.infer_async(await loop.run_in_executor(decoder, self._decode, message))
                 except (ObservationError, RequestError) as err:
                     await ws.send(f"error: {err}")
-                    wait = budget.refuse()
+                    ws.budget.refuse()  # paid in the reading of the next message
                     continue
                 except Exception as err:  # a message no check foresaw: one error reply, the connection goes on
                     log.exception("message failed")
                     await ws.send(f"error: internal error on this message ({type(err).__name__}); the connection goes on")
-                    wait = budget.refuse()
+                    ws.budget.refuse()
                     continue
                 if prev_total_ms is not None:  # openpi's figure: the previous request, receive to sent
                     reply["server_timing"]["prev_total_ms"] = prev_total_ms

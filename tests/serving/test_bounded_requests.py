@@ -162,18 +162,19 @@ def test_a_read_budget_spends_its_burst_at_once_then_waits_for_the_rate():
 
 @pytest.mark.parametrize("protocol", ["diyrobot-tcp", "openpi"])
 def test_a_client_sending_refused_messages_back_to_back_is_slowed_to_its_byte_rate(tiny_policy, protocol):
-    """Each refused message costs its connection one burst (256 KiB at 2 MiB/s: 1/8 s): the first spends the burst
-    the connection starts with, so the replies to 7 sent back to back take at least 5/8 s however fast the client and
-    the machine; another client is served all the while."""
+    """Each refused message costs its connection one burst (256 KiB at 2 MiB/s: 1/8 s), paid in the reading of a later
+    message (the next one on TCP, the one after on the websocket, whose next message may already be read): the first
+    spends the burst the connection starts with, so the replies to 8 sent back to back take at least 4/8 s however fast
+    the client and the machine; another client is served all the while."""
     obs = good_obs(tiny_policy)
     bad = frame({"cmd": "predict"}) if protocol == "diyrobot-tcp" else b"\xc1"  # no obs / not msgpack
     with serving(tiny_policy, protocol=protocol, max_message_bytes=1 << 18, read_bytes_per_s=2.0 * (1 << 20)) as port:
         fast, other = CLIENTS[protocol](port), CLIENTS[protocol](port)
         try:
             start = time.perf_counter()
-            for _ in range(7):
+            for _ in range(8):
                 assert fast.refused(bad)
-            assert time.perf_counter() - start >= 5 / 8
+            assert time.perf_counter() - start >= 4 / 8
             assert other.ping() and other.infer(obs)
         finally:
             fast.close()
