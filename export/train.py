@@ -38,6 +38,7 @@ from kinrt_edge.core.config import ROUTINGS, preset
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.fsio import atomic_write
 from kinrt_edge.core.outputs import check_output
+from kinrt_edge.core.tasks import PROMPTS
 from kinrt_edge.core.text import shorten
 from kinrt_edge.core.transforms import NormStats, ObservationTransform, StateMode, relative_to_state, scale_images
 from kinrt_edge.data.archetypes import load_labels
@@ -125,15 +126,33 @@ class TrainingData:
     task_index: np.ndarray  # (N,)
     transform: ObservationTransform  # the runtime's transforms, with this data's norm stats
     task_prompts: dict[str, str]  # task -> the prompt its episodes were recorded with (the checkpoint and bundle keep it)
-    start_pose: np.ndarray  # (robot dim,) the mean first state of the episodes: where the robot is brought before one
+    start_pose: np.ndarray  # (robot dim,) where the robot is brought before an episode (`start_pose_of`)
 
 
 def dataset_prompts(dataset: DemoDataset) -> dict[str, str]:
-    """Each task's prompt: the one most of its episodes carry (a dataset may mix paraphrases; ties: the first seen)."""
+    """Each task's prompt, the one `run`/`eval` give the bundle: the DIYRobot's own (PROMPTS) where the task's episodes
+    carry it (a dataset of its paraphrases: every one of them was trained, this is the first of them), else the one
+    most of its episodes carry (ties: the first seen)."""
     counts: dict[str, Counter] = {}
     for e in dataset.episodes:
         counts.setdefault(e.task, Counter())[e.prompt] += 1
-    return {task: c.most_common(1)[0][0] for task, c in counts.items()}
+    return {task: PROMPTS[task] if PROMPTS.get(task) in c else c.most_common(1)[0][0] for task, c in counts.items()}
+
+
+START_POSE_TOLERANCE = 0.05  # rad (m for a gripper): first states this close start from the same pose
+
+
+def start_pose_of(firsts: list[np.ndarray]) -> np.ndarray:
+    """The pose the robot is brought to before an episode: the mean first state of the episodes that start where most
+    do (a dataset whose episodes also start from the rest pose must not send the robot halfway between the two)."""
+    groups: list[list[np.ndarray]] = []
+    for first in firsts:
+        group = next((g for g in groups if np.abs(first - g[0]).max() <= START_POSE_TOLERANCE), None)
+        if group is None:
+            groups.append([first])
+        else:
+            group.append(first)
+    return np.mean(max(groups, key=len), axis=0)  # ties: the first seen
 
 
 def check_prompts_fit(dataset: DemoDataset, data_dir: Path, cfg) -> None:
@@ -234,7 +253,7 @@ def load_training_data(
         task_index=table["task_index"],
         transform=transform,
         task_prompts=dataset_prompts(dataset),
-        start_pose=np.mean(firsts, axis=0),
+        start_pose=start_pose_of(firsts),
     )
 
 

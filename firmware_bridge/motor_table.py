@@ -160,6 +160,11 @@ class MotorTable:
         check_devices({c.name: c.device or c.name for c in channels}, self.source)
         return replace(self, channels=tuple(c for c in channels if c.interface is not None or c.device is not None))
 
+    def rest_pose(self, joints: tuple[str, ...]) -> tuple[float, ...]:
+        """The rest pose of ``joints`` (joint units, in that order): where the arms stand parked, and where a run
+        finds them before its approach."""
+        return tuple(self.motor(name).rest for name in joints)
+
     def motor(self, joint: str) -> JointMotor:
         for m in self.motors:
             if m.joint == joint:

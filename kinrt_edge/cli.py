@@ -73,16 +73,29 @@ def collect(
     force: bool = typer.Option(
         False, help="Replace a dataset of this --format at -o (once the new one is complete). Any other file or folder is refused."
     ),
+    prompts: str = typer.Option(
+        "paraphrases",
+        help="paraphrases (each episode one of its task's DIYRobot paraphrases, in turn by seed) or canonical (the task's own).",
+    ),
+    from_rest: float = typer.Option(
+        0.0,
+        min=0.0,
+        max=1.0,
+        help="Share of the episodes (drawn per seed) that start at the robot's rest pose, where `run --robot` finds the arms; "
+        "the expert approaches home first, as the robot does.",
+    ),
 ) -> None:
     """Record scripted-expert demonstrations in the MuJoCo sim: cameras, joint state, commanded targets."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from kinrt_edge.core.tasks import resolve_tasks
+    from kinrt_edge.core.tasks import PROMPT_CHOICES, resolve_tasks
     from kinrt_edge.sim import collect as collection
 
     tasks = resolve_tasks(task)
     if dataset_format not in collection.FORMATS:
         raise KinRTError(f"--format {shorten(dataset_format)!r}: choose one of {', '.join(collection.FORMATS)}")
+    if prompts not in PROMPT_CHOICES:
+        raise KinRTError(f"--prompts {shorten(prompts)!r}: choose one of {', '.join(PROMPT_CHOICES)}")
     replace = collection.check_collect_output(output, dataset_format, force)  # never another kind of file or folder
     check_output_folder(output, "--output")  # before the first episode is recorded
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=console) as progress:
@@ -104,6 +117,8 @@ def collect(
             on_episode=show,
             dataset_format=dataset_format,
             replace=replace,
+            prompts=prompts,
+            from_rest=from_rest,
         )
     for name, tally in tallies.items():
         if tally.kept < episodes:

@@ -147,7 +147,7 @@ PRESETS: dict[str, dict] = {
         num_kv_heads=1,
         head_dim=16,
         mlp_dim=128,
-        max_tokens=64,  # the DIYRobot's longest prompt (handover_pen) is 52 with the template and 14 state tokens
+        max_tokens=64,  # every DIYRobot paraphrase (core/tasks.py) with the template and 14 state tokens (tests/test_paraphrases.py)
         expert_width=32,
         expert_mlp_dim=64,
         router_type="mlp",
@@ -155,8 +155,8 @@ PRESETS: dict[str, dict] = {
     ),
     # The embedded demo: small images, few tokens, narrow widths; a whole chunk well under 100 ms on 2 cores.
     # Sized so `kinrt-edge train` runs thousands of steps in an hour on 2 cores (~0.6 GFLOP per sample,
-    # forward + backward): 16 tokens per camera, 64 prompt tokens (the DIYRobot's longest prompt, handover_pen, is 52
-    # with the template and 14 state tokens; the shipped bundle was trained at 48 on the shorter demo prompts).
+    # forward + backward): 16 tokens per camera, 64 prompt tokens (every paraphrase of the DIYRobot's prompts fits with
+    # the template and 14 state tokens, tests/test_paraphrases.py; the shipped bundle was trained at 48 on the demo prompts).
     "demo": dict(
         image_size=64,
         patch_size=16,

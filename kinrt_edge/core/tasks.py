@@ -35,8 +35,92 @@ DEMO_PROMPTS: dict[str, str] = {
     "pull_bottle": "pull the bottle into the green region",
     "press_button": "press the button",
 }
+# Every paraphrase of each task, the DIYRobot's v3 table verbatim: the ten PROMPT_VARIANTS per task of the public KinRT
+# code (gleeacast/KinRT, hardware/diyrobot/lower_host/diyrobot_pi05_policy_tasks_v3.sh, read at commit a22197b6), in
+# its order, so paraphrase 0 is PROMPTS. The real robot's launcher picks one with PROMPT_VARIANT (canonical, random or
+# an index); `kinrt-edge collect` draws one per episode (`paraphrase_for`) so a bundle trained on them takes them all.
+PARAPHRASES: dict[str, tuple[str, ...]] = {
+    "handover_pen": (
+        PROMPTS["handover_pen"],
+        "Pick up the black pen with the right arm, pass it to the left arm, and place it into the black holder on the left.",
+        "Use the right gripper to grasp the black pen, hand it over to the left gripper, then insert it into the black pen holder.",
+        "Take the black pen using the right hand. Transfer it to the left hand and put it in the left-side black pen holder.",
+        "Perform a right-to-left handover of the black pen and insert the pen into the black holder on the left.",
+        "Grasp the black pen on the right, give it to the left arm, and seat it in the black pen holder.",
+        "Move the black pen from the right arm to the left arm, then place it in the black holder to the left.",
+        "With the right arm, pick up the black pen; pass it to the left arm and put it into the left black pen holder.",
+        "Hand the black pen from right to left, then insert it into the black pen holder on the left.",
+        "Pick the black pen, transfer it across to the left gripper, and deposit it in the left-side black holder.",
+    ),
+    "pick_box": (
+        PROMPTS["pick_box"],
+        "Move the pill box to the center of the notebook.",
+        "Place the pill box in the middle of the notebook.",
+        "Pick up the pill box and set it down at the notebook's center.",
+        "Relocate the pill box onto the center area of the notebook.",
+        "Put the pill container in the center of the notebook.",
+        "Grasp the pill box and position it in the middle of the notebook.",
+        "Transfer the pill box to the notebook and place it centrally.",
+        "Set the pill box down on the notebook's central region.",
+        "Take the pill box and place it at the center of the notebook.",
+    ),
+    "rotate_screwdriver": (
+        PROMPTS["rotate_screwdriver"],
+        "Use the right arm to turn the screwdriver 90 degrees clockwise.",
+        "Rotate the screwdriver clockwise by a quarter turn with the right arm.",
+        "With the right hand, make a 90-degree clockwise rotation of the screwdriver.",
+        "Turn the screwdriver one quarter turn clockwise using the right arm.",
+        "Use the right gripper to rotate the screwdriver 90 degrees in the clockwise direction.",
+        "Give the screwdriver a clockwise quarter-turn with the right arm.",
+        "Rotate the screwdriver to the right by 90 degrees.",
+        "Using the right arm, twist the screwdriver clockwise through 90 degrees.",
+        "Perform a right-arm clockwise quarter-turn of the screwdriver.",
+    ),
+    "pull_bottle": (
+        PROMPTS["pull_bottle"],
+        "Pull the pill box onto the adjacent black pad.",
+        "Drag the pill box onto the black pad beside it.",
+        "Move the pill box by pulling it onto the nearby black pad.",
+        "Pull the pill container onto the black pad next to it.",
+        "Bring the pill box onto the neighboring black pad.",
+        "Use a pulling motion to place the pill box onto the black pad.",
+        "Draw the pill box over to the black pad beside it.",
+        "Pull the pill box from its current position onto the adjacent black pad.",
+        "Slide the pill box onto the black pad next to it.",
+    ),
+    "press_button": (
+        PROMPTS["press_button"],
+        "Press the green button once so that the indicator changes from green to red.",
+        "Push the green button one time to switch the light from green to red.",
+        "Turn the indicator red by pressing the green button once.",
+        "Press the green control once and change the indicator light from green to red.",
+        "Make the light change from green to red with a single press of the green button.",
+        "Tap the green button once to set the indicator to red.",
+        "Use one press on the green button to switch the indicator light to red.",
+        "Single-press the green button until the green indicator becomes red.",
+        "Press the green button a single time, causing the light to turn red.",
+    ),
+}
 TASK_NAMES: tuple[str, ...] = tuple(PROMPTS)
 ALL = "all"
+PROMPT_CHOICES = ("paraphrases", "canonical")  # what `collect --prompts` records: a paraphrase per seed, or PROMPTS
+
+
+def paraphrase_for(task: str, seed: int) -> str:
+    """The paraphrase an episode of ``task`` with ``seed`` is recorded with: they take turns (seed modulo their count),
+    so consecutive seeds cover them evenly and seed 0 gets PROMPTS' wording."""
+    if task not in PARAPHRASES:
+        raise ConfigError(f"unknown task {shorten(task)!r}; choose one of {', '.join(TASK_NAMES)}")
+    variants = PARAPHRASES[task]
+    return variants[int(seed) % len(variants)]
+
+
+def task_of_prompt(prompt: str) -> str | None:
+    """The sim task a recorded prompt belongs to (any paraphrase, or the shipped bundle's demo prompt), else None."""
+    return _TASK_OF_PROMPT.get(prompt)
+
+
+_TASK_OF_PROMPT = {p: t for t, variants in PARAPHRASES.items() for p in (DEMO_PROMPTS[t], *variants)}
 
 
 def resolve_tasks(spec: str) -> tuple[str, ...]:

@@ -24,6 +24,7 @@ from functools import cached_property
 import numpy as np
 
 from kinrt_edge.core.errors import ObservationError
+from kinrt_edge.core.tasks import PARAPHRASES
 from kinrt_edge.core.text import shorten
 
 PAD, BOS, EOS = 0, 1, 2
@@ -34,7 +35,9 @@ WORD_OFFSET = STATE_OFFSET + STATE_BINS  # 515
 TYPE = "words+bytes+state-bins"
 
 # Template words, the DIYRobot tasks' vocabulary and common manipulation words; the last line holds the words of the
-# DIYRobot's own prompts (core/tasks.py). A bundle carries its own list, so growing this one changes only new models.
+# DIYRobot's own prompts, then come the words of their paraphrases (core/tasks.py) in order of appearance, appended so
+# the ids of the words before them stay. A bundle carries its own list, so growing this one changes only new models.
+_WORD = re.compile(r"[a-z0-9]+|[^\sa-z0-9]")
 BASE_WORDS: tuple[str, ...] = tuple(
     dict.fromkeys(
         """
@@ -44,10 +47,9 @@ open close hold hand handover give take grasp release drop slide insert stack fl
 pen box book screwdriver bottle button region green red blue yellow table cup block
 - black perform holder side pill center notebook 90 degree clockwise rotation using pad beside once switch indicator light
 """.split()
+        + [w for variants in PARAPHRASES.values() for p in variants for w in _WORD.findall(p.lower())]
     )
 )
-
-_WORD = re.compile(r"[a-z0-9]+|[^\sa-z0-9]")
 
 
 def discretize_state(normalized_state: np.ndarray) -> np.ndarray:

@@ -22,13 +22,12 @@ import pyarrow.parquet as pq
 
 from kinrt_edge.core import json_fields as fields
 from kinrt_edge.core.joints import CAMERA_NAMES
-from kinrt_edge.core.tasks import DEMO_PROMPTS, PROMPTS
+from kinrt_edge.core.tasks import task_of_prompt
 from kinrt_edge.core.transforms import resize_with_pad
 from kinrt_edge.data import lerobot_format as fmt
 from kinrt_edge.data.dataset import DatasetError, DatasetMeta, DemoDataset, Episode, EpisodeInfo, check_episode
 from kinrt_edge.data.video import VideoError, read_video
 
-_TASK_OF_PROMPT = {p: t for prompts in (DEMO_PROMPTS, PROMPTS) for t, p in prompts.items()}  # the sim's prompts -> task names
 MAX_RADIANS = 2 * np.pi + 0.5  # a joint beyond this read as radians was most likely recorded in degrees
 
 
@@ -155,7 +154,7 @@ class LeRobotDemoDataset(DemoDataset):
                 EpisodeInfo(
                     index=index,
                     file=location["data"],
-                    task=str(row.get("kinrt/task") or _TASK_OF_PROMPT.get(prompt, prompt)),
+                    task=str(row.get("kinrt/task") or task_of_prompt(prompt) or prompt),  # a sim prompt -> its task name
                     prompt=prompt,
                     seed=index if seed is None else fields.integer(seed, field="kinrt/seed", minimum=-(2**63), **check),
                     success=True if success is None else _flag(success, source, "kinrt/success"),

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from kinrt_edge.core.errors import ConfigError, SafetyError
+from kinrt_edge.core.joint_trapezoid import synchronized_trapezoid
 from kinrt_edge.core.joints import GRIPPER_INDICES, JOINT_NAMES, NUM_JOINTS
 from kinrt_edge.safety import SafetyLayer
 
@@ -123,37 +124,10 @@ def plan_approach(start, goal, safety: SafetyLayer, what: str = "start pose", sp
     # A joint measured a hair past its margined limit (a gripper closed on its stop) is planned from the limit:
     # the first target brings it inside, as the layer brings back any start outside the limits.
     inside = np.clip(start, safety.lower, safety.upper)
-    targets = _trapezoid(inside, goal, speed_fraction * v_max, speed_fraction * a_max, safety.dt)
+    targets = synchronized_trapezoid(inside, goal, speed_fraction * v_max, speed_fraction * a_max, safety.dt)
     plan = ApproachPlan(start, goal, targets, safety.dt, what)
     _prove(plan, safety)
     return plan
-
-
-def _trapezoid(start, goal, v_max, a_max, dt) -> np.ndarray:
-    """Targets at dt along q(t) = start + s(t) (goal - start), s a trapezoid (or triangle) in time from 0 to 1 whose
-    speed and acceleration keep every joint within ``v_max``/``a_max``; the last target is ``goal`` exactly."""
-    distance = np.abs(goal - start)
-    moving = distance > 1e-9
-    if not moving.any():
-        return np.empty((0, NUM_JOINTS))
-    speed = float(np.min(v_max[moving] / distance[moving]))  # of s, per second
-    accel = float(np.min(a_max[moving] / distance[moving]))
-    if speed * speed / accel >= 1.0:  # never reaches full speed: accelerate half the way, brake the other half
-        ramp = duration = 2.0 * math.sqrt(1.0 / accel)
-        ramp /= 2.0
-        speed = accel * ramp
-    else:
-        ramp = speed / accel
-        duration = 1.0 / speed + ramp
-    steps = max(1, math.ceil(duration / dt - 1e-9))
-    t = np.minimum(np.arange(1, steps + 1) * dt, duration)
-    s = np.where(
-        t < ramp,
-        0.5 * accel * t**2,
-        np.where(t <= duration - ramp, 0.5 * accel * ramp**2 + speed * (t - ramp), 1.0 - 0.5 * accel * (duration - t) ** 2),
-    )
-    s[-1] = 1.0
-    return start + np.clip(s, 0.0, 1.0)[:, None] * (goal - start)
 
 
 def _prove(plan: ApproachPlan, safety: SafetyLayer) -> None:

@@ -233,8 +233,7 @@ def resolve_start_pose(spec: str, manifest, table: MotorTable, safety: SafetyLay
 
 def table_rest_pose(table: MotorTable) -> np.ndarray:
     """The table's rest pose of the policy's joints, (14,) in JOINT_NAMES order (joint units)."""
-    rest = {m.joint: m.rest for m in table.motors if m.role == "joint"}
-    return np.array([rest[name] for name in JOINT_NAMES], float)
+    return np.array(table.rest_pose(JOINT_NAMES), float)
 
 
 def _approach(robot, goal: np.ndarray, what: str, safety: SafetyLayer, dry_run: bool, console: Console, settle: bool = True) -> dict:

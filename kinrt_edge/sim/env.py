@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 
 import kinrt_edge.sim  # noqa: F401  (selects the GL backend before mujoco loads)
+from firmware_bridge.motor_table import MotorTable
 from kinrt_edge.core.errors import RobotMismatchError
 from kinrt_edge.core.joints import CAMERA_NAMES, GRIPPER_INDICES, JOINT_NAMES
 from kinrt_edge.safety.robot_model import EE_FRAMES, load_robot_model
@@ -27,6 +28,12 @@ from kinrt_edge.sim.tasks import Task, get_task
 
 DEFAULT_CONTROL_HZ = 20.0
 SETTLE_S = 0.3  # objects drop onto the table after a reset before the episode starts
+
+
+def robot_rest_pose() -> np.ndarray:
+    """(14,) where the DIYRobot stands before `run --robot` approaches the start pose: the shipped motor table's rest
+    (joint units; the DIYRobot's own table holds the same), so sim episodes can start where the real arms do."""
+    return np.array(MotorTable.default().rest_pose(JOINT_NAMES), dtype=float)
 
 
 class DIYRobotSim:
@@ -62,12 +69,13 @@ class DIYRobotSim:
         self.succeeded = False
 
     # -- episode -------------------------------------------------------------
-    def reset(self, seed: int) -> None:
-        """Robot at home, the task's objects at poses drawn from ``seed``, objects settled."""
+    def reset(self, seed: int, start_pose: np.ndarray | None = None) -> None:
+        """Robot at ``start_pose`` (14,) (default: the URDF home pose), the task's objects at poses drawn from
+        ``seed``, objects settled."""
         self.seed = int(seed)
         rng = np.random.default_rng(self.seed)
         mujoco.mj_resetData(self.model, self.data)
-        self.set_joint_positions(self.robot.home)
+        self.set_joint_positions(self.robot.home if start_pose is None else np.asarray(start_pose, dtype=float))
         self.task.reset(self, rng)
         mujoco.mj_forward(self.model, self.data)
         for _ in range(round(SETTLE_S / PHYSICS_TIMESTEP)):
