@@ -154,8 +154,7 @@ def resolve_units(ckpt: Checkpoint, units: str | None) -> str:
 
 
 def _start_pose(ckpt: Checkpoint) -> tuple[float, ...] | None:
-    """The start pose `train` recorded (the mean first state of the demonstrations that start where most do; the
-    checkpoint's units); None for an imported checkpoint."""
+    """The demonstrations' mean first state `train` recorded (the checkpoint's units); None for an imported checkpoint."""
     pose = ckpt.extra.get("start_pose")
     if pose is None:
         return None

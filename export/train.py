@@ -126,7 +126,7 @@ class TrainingData:
     task_index: np.ndarray  # (N,)
     transform: ObservationTransform  # the runtime's transforms, with this data's norm stats
     task_prompts: dict[str, str]  # task -> the prompt its episodes were recorded with (the checkpoint and bundle keep it)
-    start_pose: np.ndarray  # (robot dim,) where the robot is brought before an episode (`start_pose_of`)
+    start_pose: np.ndarray  # (robot dim,) the mean first state of the episodes: where the robot is brought before one
 
 
 def dataset_prompts(dataset: DemoDataset) -> dict[str, str]:
@@ -137,22 +137,6 @@ def dataset_prompts(dataset: DemoDataset) -> dict[str, str]:
     for e in dataset.episodes:
         counts.setdefault(e.task, Counter())[e.prompt] += 1
     return {task: PROMPTS[task] if PROMPTS.get(task) in c else c.most_common(1)[0][0] for task, c in counts.items()}
-
-
-START_POSE_TOLERANCE = 0.05  # rad (m for a gripper): first states this close start from the same pose
-
-
-def start_pose_of(firsts: list[np.ndarray]) -> np.ndarray:
-    """The pose the robot is brought to before an episode: the mean first state of the episodes that start where most
-    do (a dataset whose episodes also start from the rest pose must not send the robot halfway between the two)."""
-    groups: list[list[np.ndarray]] = []
-    for first in firsts:
-        group = next((g for g in groups if np.abs(first - g[0]).max() <= START_POSE_TOLERANCE), None)
-        if group is None:
-            groups.append([first])
-        else:
-            group.append(first)
-    return np.mean(max(groups, key=len), axis=0)  # ties: the first seen
 
 
 def check_prompts_fit(dataset: DemoDataset, data_dir: Path, cfg) -> None:
@@ -253,7 +237,7 @@ def load_training_data(
         task_index=table["task_index"],
         transform=transform,
         task_prompts=dataset_prompts(dataset),
-        start_pose=start_pose_of(firsts),
+        start_pose=np.mean(firsts, axis=0),
     )
 
 

@@ -77,12 +77,12 @@ def collect(
         "paraphrases",
         help="paraphrases (each episode one of its task's DIYRobot paraphrases, in turn by seed) or canonical (the task's own).",
     ),
-    from_rest: float = typer.Option(
+    from_approach: float = typer.Option(
         0.0,
         min=0.0,
         max=1.0,
-        help="Share of the episodes (drawn per seed) that start at the robot's rest pose, where `run --robot` finds the arms; "
-        "the expert approaches home first, as the robot does.",
+        help="Share of the episodes (drawn per seed) that start where `run --robot`'s approach leaves the arms: "
+        "home, each joint off it within the approach's settle tolerance.",
     ),
 ) -> None:
     """Record scripted-expert demonstrations in the MuJoCo sim: cameras, joint state, commanded targets."""
@@ -118,7 +118,7 @@ def collect(
             dataset_format=dataset_format,
             replace=replace,
             prompts=prompts,
-            from_rest=from_rest,
+            from_approach=from_approach,
         )
     for name, tally in tallies.items():
         if tally.kept < episodes:

@@ -1,17 +1,17 @@
-"""`kinrt-edge train` on a dataset of paraphrases and of two start poses: every frame is tokenized with its own
-episode's prompt, the bundle is prompted with the DIYRobot's own wording, and the robot is brought to the pose most
-episodes start from, not halfway between the two."""
+"""`kinrt-edge train` on a dataset of paraphrases and of approach starts: every frame is tokenized with its own
+episode's prompt, the bundle is prompted with the DIYRobot's own wording, and its start pose, the mean first state,
+stays where the approach settles the arms."""
 
 import numpy as np
 
-from export.train import START_POSE_TOLERANCE, dataset_prompts, load_training_data, start_pose_of
+from export.train import dataset_prompts, load_training_data
 from kinrt_edge.core.config import preset
 from kinrt_edge.core.joints import CAMERA_NAMES
+from kinrt_edge.core.start_tolerance import start_tolerance
 from kinrt_edge.core.tasks import PARAPHRASES, PROMPTS
 from kinrt_edge.core.tokenizer import BOS, DEFAULT
 from kinrt_edge.data.dataset import DatasetMeta, DemoDataset, DemoWriter, Episode
 from kinrt_edge.safety.robot_model import load_robot_model
-from kinrt_edge.sim.env import robot_rest_pose
 
 SIZE = 32  # the tiny preset's
 
@@ -45,14 +45,12 @@ def test_each_frame_is_tokenized_with_its_episodes_paraphrase_and_the_bundle_pro
     assert first == len(data.tokens)
 
 
-def test_the_start_pose_is_where_most_episodes_start_not_a_blend_with_the_rest_pose(tmp_path):
-    home, rest = load_robot_model().home, robot_rest_pose()
-    jitter = np.random.default_rng(1).uniform(-0.3, 0.3, (5, 14)) * START_POSE_TOLERANCE
-    firsts = [home + jitter[0], rest, home + jitter[1], rest + jitter[2], home + jitter[3]]
-    np.testing.assert_allclose(start_pose_of(firsts), np.mean([firsts[i] for i in (0, 2, 4)], axis=0))
-    assert np.abs(np.mean(firsts, axis=0) - home).max() > 0.5  # what the mean of them all would have sent the robot to
-    # and a dataset recorded so, read as training reads it
-    dataset = write(tmp_path / "d", [("pick_box", PROMPTS["pick_box"], f) for f in firsts])
+def test_the_start_pose_of_home_and_approach_starts_is_their_mean_within_the_tolerance_of_home(tmp_path):
+    home, tolerance = load_robot_model().home, start_tolerance()
+    offsets = np.random.default_rng(1).uniform(-1, 1, (4, 14)) * tolerance  # as `collect --from-approach` draws them
+    firsts = [home, home + offsets[0], home + offsets[1], home, home + offsets[2], home + offsets[3]]
+    write(tmp_path / "d", [("pick_box", PROMPTS["pick_box"], f) for f in firsts])
     cfg = preset("tiny")
     data = load_training_data(tmp_path / "d", None, cfg, cfg.horizon)
-    assert len(dataset.episodes) == 5 and np.abs(data.start_pose - home).max() < START_POSE_TOLERANCE
+    np.testing.assert_allclose(data.start_pose, np.mean(np.float32(firsts), axis=0), atol=1e-6)
+    assert np.all(np.abs(data.start_pose - home) <= tolerance)  # the approach goes to home, give or take its tolerance

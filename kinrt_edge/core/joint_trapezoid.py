@@ -1,5 +1,5 @@
-"""A move in joint space where every joint starts and stops together: the robot's approach and the sim's demonstrations
-that start where the robot stands before it (both follow the same profile, at their own speed limits)."""
+"""A move in joint space where every joint starts and stops together: the profile of the robot's approach to its start
+pose (kinrt_edge/robot/approach.py)."""
 
 from __future__ import annotations
 

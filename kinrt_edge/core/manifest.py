@@ -107,8 +107,8 @@ class Manifest:
     merged_experts: GraphSpec | None = None
     # of state, actions and their norm stats: one of UNITS; None: a bundle exported before units were recorded (rad)
     units: str | None = None
-    # the mean first state of the demonstrations that start where most do (robot dim, in ``units``): where `run --robot`
-    # brings the arms before an episode; None: unknown (an imported checkpoint), the URDF home pose is used (approach.py)
+    # the mean first state of the demonstrations (robot dim, in ``units``): where `run --robot` brings the arms before
+    # an episode; None: unknown (an imported checkpoint), the URDF home pose is used (kinrt_edge/robot/approach.py)
     start_pose: tuple[float, ...] | None = None
     created: str = ""
     files: dict[str, FileEntry] = field(default_factory=dict)  # filled in by write_manifest

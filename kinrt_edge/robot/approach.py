@@ -6,7 +6,7 @@ the arms there along a synchronized trapezoid in joint space (every joint starts
 ``speed_fraction`` of the URDF velocity and of the safety layer's acceleration), checked at plan time through the
 safety layer chunk by chunk: the layer must return the path unchanged, or nothing moves. The path is then sent one
 target per control period, the cameras read at every tick as during an episode (a stale camera stops it like any
-other), and the goal held until every joint is measured within ``tolerance`` of it.
+other), and the goal held until every joint is measured within its tolerance of it (`kinrt_edge.core.start_tolerance`).
 
     plan = plan_approach(robot.read_state(), goal, safety)
     print(plan.describe())
@@ -27,11 +27,10 @@ import numpy as np
 from kinrt_edge.core.errors import ConfigError, SafetyError
 from kinrt_edge.core.joint_trapezoid import synchronized_trapezoid
 from kinrt_edge.core.joints import GRIPPER_INDICES, JOINT_NAMES, NUM_JOINTS
+from kinrt_edge.core.start_tolerance import start_tolerance
 from kinrt_edge.safety import SafetyLayer
 
 SPEED_FRACTION = 0.5  # of the URDF velocity and the layer's acceleration: a move nobody asked the policy for
-ARM_TOLERANCE = 0.02  # rad: an arm joint is at its goal
-GRIPPER_TOLERANCE = 0.002  # m of finger travel
 SETTLE_S = 3.0  # how long the goal is held for the motors to reach it
 SETTLE_GAIN = 0.3  # of the measured error added to the setpoint offset per control period
 MAX_SETTLE_OFFSET = 0.15  # rad the setpoint may stand past the goal to hold a loaded joint there
@@ -171,7 +170,7 @@ def run_approach(robot, plan: ApproachPlan, safety: SafetyLayer, settle_s: float
         robot.send_targets(target)
     if settle_s is None:
         return robot.read_state()
-    tolerance = np.where(_GRIPPERS, GRIPPER_TOLERANCE, ARM_TOLERANCE)
+    tolerance = start_tolerance()
     deadline = time.monotonic() + settle_s
     sent, step, offset = plan.goal.copy(), np.zeros(NUM_JOINTS), np.zeros(NUM_JOINTS)
     while True:

@@ -7,9 +7,9 @@ the three camera views at the model's image size and the joint state, read
 Episode seeds for a task run ``seed, seed + 1, ...``; the same seed always
 replays the same episode (scene poses and expert jitter both come from it, and so do
 the prompt it is recorded with, ``prompts="paraphrases"``: the task's paraphrases in
-turn, `kinrt_edge.core.tasks.paraphrase_for`, and whether it starts from the robot's
-rest pose, drawn with probability ``from_rest``: where `run --robot` finds the arms
-before its approach; the expert then approaches home first, as the robot does).
+turn, `kinrt_edge.core.tasks.paraphrase_for`, and whether it starts where `run --robot`'s
+approach leaves the arms, drawn with probability ``from_approach``: home, each joint off it
+by up to the approach's settle tolerance, still; the expert's script starts from there).
 Only successful episodes are kept unless ``keep_failed`` (then the flag is
 recorded and the loader hides them by default); failed seeds are skipped and
 the next seed tried, up to ``max_attempts`` per wanted episode. Collecting into
@@ -36,9 +36,10 @@ from pathlib import Path
 import numpy as np
 
 from kinrt_edge.core.outputs import check_output, replacing_folder
+from kinrt_edge.core.start_tolerance import start_tolerance
 from kinrt_edge.core.tasks import PROMPT_CHOICES, PROMPTS, paraphrase_for
 from kinrt_edge.data.dataset import FORMAT_NAME, INDEX_FILE, DatasetError, DatasetMeta, DemoWriter, Episode
-from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim, robot_rest_pose
+from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim
 from kinrt_edge.sim.expert import scripted_episode
 
 BUDGET_HZ = 20.0  # Task.max_steps counts control steps at this rate
@@ -77,32 +78,36 @@ def check_collect_output(out: str | os.PathLike, dataset_format: str, force: boo
 @dataclass(frozen=True)
 class Start:
     """How each episode begins, drawn from its seed: the prompt it is recorded with (``prompts``: "paraphrases", the
-    task's in turn, or "canonical", PROMPTS) and whether it starts from the robot's rest pose (``from_rest``: the
-    probability, from the seed's own stream, apart from the scene's and the expert's)."""
+    task's in turn, or "canonical", PROMPTS) and whether it starts where `run --robot`'s approach leaves the arms
+    (``from_approach``: the probability; it and the pose come from the seed's own stream, apart from the scene's and
+    the expert's, so an episode from home is the one it was without this choice)."""
 
     prompts: str = "paraphrases"
-    from_rest: float = 0.0
+    from_approach: float = 0.0
 
     def __post_init__(self):
         if self.prompts not in PROMPT_CHOICES:
             raise DatasetError(f"prompts must be one of {', '.join(PROMPT_CHOICES)}; got {self.prompts!r}")
-        if not 0.0 <= self.from_rest <= 1.0:
-            raise DatasetError(f"from_rest is a share of the episodes, 0 to 1; got {self.from_rest!r}")
+        if not 0.0 <= self.from_approach <= 1.0:
+            raise DatasetError(f"from_approach is a share of the episodes, 0 to 1; got {self.from_approach!r}")
 
     def prompt(self, task: str, seed: int) -> str:
         return paraphrase_for(task, seed) if self.prompts == "paraphrases" else PROMPTS[task]
 
-    def starts_from_rest(self, seed: int) -> bool:
-        return bool(np.random.default_rng([int(seed), 11]).random() < self.from_rest)
-
-    def pose(self, seed: int) -> np.ndarray | None:
-        """(14,) the start pose of the episode with ``seed``; None: the sim's own (the URDF home)."""
-        return robot_rest_pose() if self.starts_from_rest(seed) else None
+    def pose(self, seed: int, home: np.ndarray) -> np.ndarray | None:
+        """(14,) where the episode with ``seed`` starts; None: the sim's own, ``home`` exactly. An approach start is
+        ``home`` (the start pose a bundle trained on these records) with each joint off it by up to its settle
+        tolerance, drawn uniformly: anywhere the approach may hand the arms to the policy."""
+        stream = np.random.default_rng([int(seed), 11])
+        if not stream.random() < self.from_approach:
+            return None
+        tolerance = start_tolerance()
+        return home + stream.uniform(-tolerance, tolerance)
 
 
 def record_episode(sim: DIYRobotSim, seed: int, prompt: str | None = None, start_pose: np.ndarray | None = None) -> Episode:
-    """Reset ``sim`` with ``seed`` (the arms at ``start_pose``, default home) and record one scripted episode, cut at
-    the task's step budget, with ``prompt`` (default: the task's own)."""
+    """Reset ``sim`` with ``seed`` (the arms still at ``start_pose``, default home) and record one scripted episode,
+    cut at the task's step budget, with ``prompt`` (default: the task's own)."""
     max_steps = round(sim.task.max_steps * sim.control_hz / BUDGET_HZ)
     images: dict[str, list[np.ndarray]] = {camera: [] for camera in sim.camera_names}
     states, actions = [], []
@@ -146,12 +151,12 @@ def collect(
     dataset_format: str = "kinrt",
     replace: bool = False,
     prompts: str = "paraphrases",
-    from_rest: float = 0.0,
+    from_approach: float = 0.0,
 ) -> dict[str, TaskTally]:
     """Collect ``episodes`` successful demonstrations of each task into ``out``; returns a tally per task.
     ``replace`` (what `check_collect_output` said): write a new dataset that takes ``out``'s place only when done.
-    ``prompts``, ``from_rest``: each episode's instruction and start (see the module's docstring)."""
-    start = Start(prompts, from_rest)  # refused here, before the output folder is touched
+    ``prompts``, ``from_approach``: each episode's instruction and start (see the module's docstring)."""
+    start = Start(prompts, from_approach)  # refused here, before the output folder is touched
     with replacing_folder(out, replace) as folder:
         return _collect_into(
             folder, tasks, episodes, image_size, seed, control_hz, keep_failed, max_attempts, on_episode, dataset_format, start
@@ -188,7 +193,7 @@ def _collect(
             episode_seed = seed
             while tally.kept < episodes and tally.attempts < max_attempts * episodes:
                 if (task, episode_seed) not in stored:
-                    episode = record_episode(sim, episode_seed, start.prompt(task, episode_seed), start.pose(episode_seed))
+                    episode = record_episode(sim, episode_seed, start.prompt(task, episode_seed), start.pose(episode_seed, sim.robot.home))
                     tally.attempts += 1
                     tally.successes += episode.success
                     if episode.success or keep_failed:

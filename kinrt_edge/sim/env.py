@@ -18,7 +18,6 @@ import mujoco
 import numpy as np
 
 import kinrt_edge.sim  # noqa: F401  (selects the GL backend before mujoco loads)
-from firmware_bridge.motor_table import MotorTable
 from kinrt_edge.core.errors import RobotMismatchError
 from kinrt_edge.core.joints import CAMERA_NAMES, GRIPPER_INDICES, JOINT_NAMES
 from kinrt_edge.safety.robot_model import EE_FRAMES, load_robot_model
@@ -28,12 +27,6 @@ from kinrt_edge.sim.tasks import Task, get_task
 
 DEFAULT_CONTROL_HZ = 20.0
 SETTLE_S = 0.3  # objects drop onto the table after a reset before the episode starts
-
-
-def robot_rest_pose() -> np.ndarray:
-    """(14,) where the DIYRobot stands before `run --robot` approaches the start pose: the shipped motor table's rest
-    (joint units; the DIYRobot's own table holds the same), so sim episodes can start where the real arms do."""
-    return np.array(MotorTable.default().rest_pose(JOINT_NAMES), dtype=float)
 
 
 class DIYRobotSim:

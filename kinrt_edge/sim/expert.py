@@ -21,9 +21,8 @@ waypoint's duration is scaled by up to +-``timing_jitter`` and its position is
 perturbed by a few millimetres (``position_noise``), on top of the task's own
 randomized object poses.
 
-An episode that starts away from home (at the robot's rest pose: ``kinrt-edge collect --from-rest``) first moves
-every joint together to home and holds it there, the profile of `run --robot`'s approach at the expert's own
-speed limits; the waypoints start from home as in every other episode.
+The script starts from the pose the sim was reset to, as measured: home, or a little off it for an episode that
+starts where `run --robot`'s approach leaves the arms (``kinrt-edge collect --from-approach``).
 """
 
 from __future__ import annotations
@@ -33,7 +32,6 @@ from collections.abc import Iterator
 import numpy as np
 import pinocchio as pin
 
-from kinrt_edge.core.joint_trapezoid import synchronized_trapezoid
 from kinrt_edge.core.joints import GRIPPER_INDICES
 from kinrt_edge.safety.ik import BimanualIK
 from kinrt_edge.safety.robot_model import SIDES
@@ -41,8 +39,6 @@ from kinrt_edge.sim.env import DIYRobotSim
 
 IK_MARGIN = 0.03  # rad inside the URDF limits; the safety layer's margin is smaller, so demos pass it untouched
 SPEED_FRACTION = 0.8  # of the URDF velocity limits, for the arms (IK) and the grippers (clipped)
-AT_HOME = 0.02  # rad (m for a gripper): an episode starting farther than this from home approaches it first
-APPROACH_HOLD_S = 0.3  # the home pose held after that approach, for the arms to settle there
 
 
 def min_jerk(s: float) -> float:
@@ -75,21 +71,8 @@ class ScriptedExpert:
         # A min-jerk move of length d over T peaks at 1.875 d/T in speed and 5.774 d/T^2 in acceleration.
         return max(1.875 * distance / self.gripper_speed[n], np.sqrt(5.774 * distance / self.gripper_accel[n]))
 
-    def _approach_home(self) -> Iterator[np.ndarray]:
-        """From a start away from home (the robot's rest pose), the robot's own approach: every joint moving together
-        to home, then held there; the task's script starts from home, as on the robot after `run --robot`'s approach."""
-        sim = self.sim
-        start, home = sim.read_state(), sim.robot.home
-        if np.abs(start - home).max() <= AT_HOME:
-            return
-        robot = sim.robot
-        yield from synchronized_trapezoid(start, home, SPEED_FRACTION * robot.velocity, SPEED_FRACTION * robot.acceleration, sim.control_dt)
-        for _ in range(round(APPROACH_HOLD_S * sim.control_hz)):
-            yield home.copy()
-
     def __iter__(self) -> Iterator[np.ndarray]:
         sim = self.sim
-        yield from self._approach_home()
         q = sim.read_state()
         poses = {side: sim.ee_pose(side) for side in SIDES}
         grippers = {side: float(q[i]) for side, i in zip(SIDES, GRIPPER_INDICES)}
