@@ -38,6 +38,7 @@ from kinrt_edge.core.config import ROUTINGS, preset
 from kinrt_edge.core.errors import KinRTError
 from kinrt_edge.core.fsio import atomic_write
 from kinrt_edge.core.outputs import check_output
+from kinrt_edge.core.tasks import PROMPTS
 from kinrt_edge.core.text import shorten
 from kinrt_edge.core.transforms import NormStats, ObservationTransform, StateMode, relative_to_state, scale_images
 from kinrt_edge.data.archetypes import load_labels
@@ -129,11 +130,13 @@ class TrainingData:
 
 
 def dataset_prompts(dataset: DemoDataset) -> dict[str, str]:
-    """Each task's prompt: the one most of its episodes carry (a dataset may mix paraphrases; ties: the first seen)."""
+    """Each task's prompt, the one `run`/`eval` give the bundle: the DIYRobot's own (PROMPTS) where the task's episodes
+    carry it (a dataset of its paraphrases: every one of them was trained, this is the first of them), else the one
+    most of its episodes carry (ties: the first seen)."""
     counts: dict[str, Counter] = {}
     for e in dataset.episodes:
         counts.setdefault(e.task, Counter())[e.prompt] += 1
-    return {task: c.most_common(1)[0][0] for task, c in counts.items()}
+    return {task: PROMPTS[task] if PROMPTS.get(task) in c else c.most_common(1)[0][0] for task, c in counts.items()}
 
 
 def check_prompts_fit(dataset: DemoDataset, data_dir: Path, cfg) -> None:

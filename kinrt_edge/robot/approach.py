@@ -6,7 +6,7 @@ the arms there along a synchronized trapezoid in joint space (every joint starts
 ``speed_fraction`` of the URDF velocity and of the safety layer's acceleration), checked at plan time through the
 safety layer chunk by chunk: the layer must return the path unchanged, or nothing moves. The path is then sent one
 target per control period, the cameras read at every tick as during an episode (a stale camera stops it like any
-other), and the goal held until every joint is measured within ``tolerance`` of it.
+other), and the goal held until every joint is measured within its tolerance of it (`kinrt_edge.core.start_tolerance`).
 
     plan = plan_approach(robot.read_state(), goal, safety)
     print(plan.describe())
@@ -25,12 +25,12 @@ from pathlib import Path
 import numpy as np
 
 from kinrt_edge.core.errors import ConfigError, SafetyError
+from kinrt_edge.core.joint_trapezoid import synchronized_trapezoid
 from kinrt_edge.core.joints import GRIPPER_INDICES, JOINT_NAMES, NUM_JOINTS
+from kinrt_edge.core.start_tolerance import start_tolerance
 from kinrt_edge.safety import SafetyLayer
 
 SPEED_FRACTION = 0.5  # of the URDF velocity and the layer's acceleration: a move nobody asked the policy for
-ARM_TOLERANCE = 0.02  # rad: an arm joint is at its goal
-GRIPPER_TOLERANCE = 0.002  # m of finger travel
 SETTLE_S = 3.0  # how long the goal is held for the motors to reach it
 SETTLE_GAIN = 0.3  # of the measured error added to the setpoint offset per control period
 MAX_SETTLE_OFFSET = 0.15  # rad the setpoint may stand past the goal to hold a loaded joint there
@@ -123,37 +123,10 @@ def plan_approach(start, goal, safety: SafetyLayer, what: str = "start pose", sp
     # A joint measured a hair past its margined limit (a gripper closed on its stop) is planned from the limit:
     # the first target brings it inside, as the layer brings back any start outside the limits.
     inside = np.clip(start, safety.lower, safety.upper)
-    targets = _trapezoid(inside, goal, speed_fraction * v_max, speed_fraction * a_max, safety.dt)
+    targets = synchronized_trapezoid(inside, goal, speed_fraction * v_max, speed_fraction * a_max, safety.dt)
     plan = ApproachPlan(start, goal, targets, safety.dt, what)
     _prove(plan, safety)
     return plan
-
-
-def _trapezoid(start, goal, v_max, a_max, dt) -> np.ndarray:
-    """Targets at dt along q(t) = start + s(t) (goal - start), s a trapezoid (or triangle) in time from 0 to 1 whose
-    speed and acceleration keep every joint within ``v_max``/``a_max``; the last target is ``goal`` exactly."""
-    distance = np.abs(goal - start)
-    moving = distance > 1e-9
-    if not moving.any():
-        return np.empty((0, NUM_JOINTS))
-    speed = float(np.min(v_max[moving] / distance[moving]))  # of s, per second
-    accel = float(np.min(a_max[moving] / distance[moving]))
-    if speed * speed / accel >= 1.0:  # never reaches full speed: accelerate half the way, brake the other half
-        ramp = duration = 2.0 * math.sqrt(1.0 / accel)
-        ramp /= 2.0
-        speed = accel * ramp
-    else:
-        ramp = speed / accel
-        duration = 1.0 / speed + ramp
-    steps = max(1, math.ceil(duration / dt - 1e-9))
-    t = np.minimum(np.arange(1, steps + 1) * dt, duration)
-    s = np.where(
-        t < ramp,
-        0.5 * accel * t**2,
-        np.where(t <= duration - ramp, 0.5 * accel * ramp**2 + speed * (t - ramp), 1.0 - 0.5 * accel * (duration - t) ** 2),
-    )
-    s[-1] = 1.0
-    return start + np.clip(s, 0.0, 1.0)[:, None] * (goal - start)
 
 
 def _prove(plan: ApproachPlan, safety: SafetyLayer) -> None:
@@ -197,7 +170,7 @@ def run_approach(robot, plan: ApproachPlan, safety: SafetyLayer, settle_s: float
         robot.send_targets(target)
     if settle_s is None:
         return robot.read_state()
-    tolerance = np.where(_GRIPPERS, GRIPPER_TOLERANCE, ARM_TOLERANCE)
+    tolerance = start_tolerance()
     deadline = time.monotonic() + settle_s
     sent, step, offset = plan.goal.copy(), np.zeros(NUM_JOINTS), np.zeros(NUM_JOINTS)
     while True:

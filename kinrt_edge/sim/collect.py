@@ -5,7 +5,11 @@ the three camera views at the model's image size and the joint state, read
 *before* the step, and the expert's absolute joint targets sent in that step.
 
 Episode seeds for a task run ``seed, seed + 1, ...``; the same seed always
-replays the same episode (scene poses and expert jitter both come from it).
+replays the same episode (scene poses and expert jitter both come from it, and so do
+the prompt it is recorded with, ``prompts="paraphrases"``: the task's paraphrases in
+turn, `kinrt_edge.core.tasks.paraphrase_for`, and whether it starts where `run --robot`'s
+approach leaves the arms, drawn with probability ``from_approach``: home, each joint off it
+by up to the approach's settle tolerance, still; the expert's script starts from there).
 Only successful episodes are kept unless ``keep_failed`` (then the flag is
 recorded and the loader hides them by default); failed seeds are skipped and
 the next seed tried, up to ``max_attempts`` per wanted episode. Collecting into
@@ -32,6 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from kinrt_edge.core.outputs import check_output, replacing_folder
+from kinrt_edge.core.start_tolerance import start_tolerance
+from kinrt_edge.core.tasks import PROMPT_CHOICES, PROMPTS, paraphrase_for
 from kinrt_edge.data.dataset import FORMAT_NAME, INDEX_FILE, DatasetError, DatasetMeta, DemoWriter, Episode
 from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim
 from kinrt_edge.sim.expert import scripted_episode
@@ -69,12 +75,43 @@ def check_collect_output(out: str | os.PathLike, dataset_format: str, force: boo
     return ours and force
 
 
-def record_episode(sim: DIYRobotSim, seed: int) -> Episode:
-    """Reset ``sim`` with ``seed`` and record one scripted episode, cut at the task's step budget."""
+@dataclass(frozen=True)
+class Start:
+    """How each episode begins, drawn from its seed: the prompt it is recorded with (``prompts``: "paraphrases", the
+    task's in turn, or "canonical", PROMPTS) and whether it starts where `run --robot`'s approach leaves the arms
+    (``from_approach``: the probability; it and the pose come from the seed's own stream, apart from the scene's and
+    the expert's, so an episode from home is the one it was without this choice)."""
+
+    prompts: str = "paraphrases"
+    from_approach: float = 0.0
+
+    def __post_init__(self):
+        if self.prompts not in PROMPT_CHOICES:
+            raise DatasetError(f"prompts must be one of {', '.join(PROMPT_CHOICES)}; got {self.prompts!r}")
+        if not 0.0 <= self.from_approach <= 1.0:
+            raise DatasetError(f"from_approach is a share of the episodes, 0 to 1; got {self.from_approach!r}")
+
+    def prompt(self, task: str, seed: int) -> str:
+        return paraphrase_for(task, seed) if self.prompts == "paraphrases" else PROMPTS[task]
+
+    def pose(self, seed: int, home: np.ndarray) -> np.ndarray | None:
+        """(14,) where the episode with ``seed`` starts; None: the sim's own, ``home`` exactly. An approach start is
+        ``home`` (the start pose a bundle trained on these records) with each joint off it by up to its settle
+        tolerance, drawn uniformly: anywhere the approach may hand the arms to the policy."""
+        stream = np.random.default_rng([int(seed), 11])
+        if not stream.random() < self.from_approach:
+            return None
+        tolerance = start_tolerance()
+        return home + stream.uniform(-tolerance, tolerance)
+
+
+def record_episode(sim: DIYRobotSim, seed: int, prompt: str | None = None, start_pose: np.ndarray | None = None) -> Episode:
+    """Reset ``sim`` with ``seed`` (the arms still at ``start_pose``, default home) and record one scripted episode,
+    cut at the task's step budget, with ``prompt`` (default: the task's own)."""
     max_steps = round(sim.task.max_steps * sim.control_hz / BUDGET_HZ)
     images: dict[str, list[np.ndarray]] = {camera: [] for camera in sim.camera_names}
     states, actions = [], []
-    for step, targets in enumerate(scripted_episode(sim, seed)):
+    for step, targets in enumerate(scripted_episode(sim, seed, start_pose)):
         if step == max_steps:
             break
         states.append(sim.read_state())
@@ -87,7 +124,7 @@ def record_episode(sim: DIYRobotSim, seed: int) -> Episode:
         state=np.asarray(states, dtype=np.float32),  # (T, 14)
         actions=np.asarray(actions, dtype=np.float32),  # (T, 14)
         task=sim.task.name,
-        prompt=sim.task.prompt,
+        prompt=sim.task.prompt if prompt is None else prompt,
         seed=seed,
         success=bool(sim.succeeded),
     )
@@ -113,21 +150,27 @@ def collect(
     on_episode: Callable[[str, Episode, TaskTally], None] | None = None,
     dataset_format: str = "kinrt",
     replace: bool = False,
+    prompts: str = "paraphrases",
+    from_approach: float = 0.0,
 ) -> dict[str, TaskTally]:
     """Collect ``episodes`` successful demonstrations of each task into ``out``; returns a tally per task.
-    ``replace`` (what `check_collect_output` said): write a new dataset that takes ``out``'s place only when done."""
+    ``replace`` (what `check_collect_output` said): write a new dataset that takes ``out``'s place only when done.
+    ``prompts``, ``from_approach``: each episode's instruction and start (see the module's docstring)."""
+    start = Start(prompts, from_approach)  # refused here, before the output folder is touched
     with replacing_folder(out, replace) as folder:
-        return _collect_into(folder, tasks, episodes, image_size, seed, control_hz, keep_failed, max_attempts, on_episode, dataset_format)
+        return _collect_into(
+            folder, tasks, episodes, image_size, seed, control_hz, keep_failed, max_attempts, on_episode, dataset_format, start
+        )
 
 
-def _collect_into(out, tasks, episodes, image_size, seed, control_hz, keep_failed, max_attempts, on_episode, dataset_format):
+def _collect_into(out, tasks, episodes, image_size, seed, control_hz, keep_failed, max_attempts, on_episode, dataset_format, start):
     meta = DatasetMeta(control_hz=control_hz, image_size=image_size)
     if dataset_format == "lerobot":
         from kinrt_edge.data.lerobot_writer import LeRobotWriter  # pyarrow: only for this format
 
         writer = LeRobotWriter(out, meta, robot_type=SIM_ROBOT_TYPE)
         try:
-            tallies = _collect(writer, {}, tasks, episodes, seed, control_hz, image_size, keep_failed, max_attempts, on_episode)
+            tallies = _collect(writer, {}, tasks, episodes, seed, control_hz, image_size, keep_failed, max_attempts, on_episode, start)
         except BaseException:
             writer.abort()
             raise
@@ -137,10 +180,12 @@ def _collect_into(out, tasks, episodes, image_size, seed, control_hz, keep_faile
         raise DatasetError(f"unknown dataset format {dataset_format!r}; choose one of {', '.join(FORMATS)}")
     writer = DemoWriter(out, meta)
     stored = {(e.task, e.seed): e.success for e in writer.episodes}
-    return _collect(writer, stored, tasks, episodes, seed, control_hz, image_size, keep_failed, max_attempts, on_episode)
+    return _collect(writer, stored, tasks, episodes, seed, control_hz, image_size, keep_failed, max_attempts, on_episode, start)
 
 
-def _collect(writer, stored, tasks, episodes, seed, control_hz, image_size, keep_failed, max_attempts, on_episode) -> dict[str, TaskTally]:
+def _collect(
+    writer, stored, tasks, episodes, seed, control_hz, image_size, keep_failed, max_attempts, on_episode, start
+) -> dict[str, TaskTally]:
     tallies = {}
     for task in tasks:
         tally = tallies[task] = TaskTally(kept=sum(ok for (t, _), ok in stored.items() if t == task))
@@ -148,7 +193,7 @@ def _collect(writer, stored, tasks, episodes, seed, control_hz, image_size, keep
             episode_seed = seed
             while tally.kept < episodes and tally.attempts < max_attempts * episodes:
                 if (task, episode_seed) not in stored:
-                    episode = record_episode(sim, episode_seed)
+                    episode = record_episode(sim, episode_seed, start.prompt(task, episode_seed), start.pose(episode_seed, sim.robot.home))
                     tally.attempts += 1
                     tally.successes += episode.success
                     if episode.success or keep_failed:

@@ -62,12 +62,13 @@ class DIYRobotSim:
         self.succeeded = False
 
     # -- episode -------------------------------------------------------------
-    def reset(self, seed: int) -> None:
-        """Robot at home, the task's objects at poses drawn from ``seed``, objects settled."""
+    def reset(self, seed: int, start_pose: np.ndarray | None = None) -> None:
+        """Robot at ``start_pose`` (14,) (default: the URDF home pose), the task's objects at poses drawn from
+        ``seed``, objects settled."""
         self.seed = int(seed)
         rng = np.random.default_rng(self.seed)
         mujoco.mj_resetData(self.model, self.data)
-        self.set_joint_positions(self.robot.home)
+        self.set_joint_positions(self.robot.home if start_pose is None else np.asarray(start_pose, dtype=float))
         self.task.reset(self, rng)
         mujoco.mj_forward(self.model, self.data)
         for _ in range(round(SETTLE_S / PHYSICS_TIMESTEP)):

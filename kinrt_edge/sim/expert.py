@@ -20,6 +20,9 @@ follow the same profile in joint space. Randomness, all from the seed: each
 waypoint's duration is scaled by up to +-``timing_jitter`` and its position is
 perturbed by a few millimetres (``position_noise``), on top of the task's own
 randomized object poses.
+
+The script starts from the pose the sim was reset to, as measured: home, or a little off it for an episode that
+starts where `run --robot`'s approach leaves the arms (``kinrt-edge collect --from-approach``).
 """
 
 from __future__ import annotations
@@ -104,7 +107,8 @@ class ScriptedExpert:
                     grippers[side] = float(waypoint.gripper(side))
 
 
-def scripted_episode(sim: DIYRobotSim, seed: int, **expert_options) -> Iterator[np.ndarray]:
-    """Reset ``sim`` with ``seed`` and yield the expert's joint targets; the caller sends each one."""
-    sim.reset(seed)
+def scripted_episode(sim: DIYRobotSim, seed: int, start_pose: np.ndarray | None = None, **expert_options) -> Iterator[np.ndarray]:
+    """Reset ``sim`` with ``seed`` (the arms at ``start_pose``, default home) and yield the expert's joint targets;
+    the caller sends each one."""
+    sim.reset(seed, start_pose)
     return iter(ScriptedExpert(sim, seed, **expert_options))
