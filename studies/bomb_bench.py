@@ -7,7 +7,7 @@ The bombs: a 390 KB PNG that decodes to 20000 x 20000 pixels, a JPEG whose heade
 a 57 MiB list of numbers as ``state``, JSON nested 50,000 deep, 56 MiB of base64 as ``state``, shapes ``[0, 2**70]`` and of 70 dimensions (diyrobot-tcp);
 the same list, a 50,000-deep msgpack, an array of 70 dimensions and one of 20000 x 20000 pixels declared (openpi). The
 server runs in this process as ``serve`` runs it (its defaults: a 16 MiB message limit, so the 57 MiB bombs are
-refused at their header, and 32 MiB/s per connection), the probe (ping, then one inference, ``--requests`` times) on a
+refused at their header, and 16 MiB/s per connection), the probe (ping, then one inference, ``--requests`` times) on a
 thread, the two bomb clients in processes of their own, each sending its bombs one after another, all the while. Targets: ping under 100 ms, inference p99 within 2x idle.
 
 ``--split-cores`` gives the server (its event loop, decoding threads and ONNX Runtime's threads) one half of this

@@ -19,7 +19,7 @@ import time
 
 MIB = 1 << 20
 DEFAULT_MAX_MESSAGE_BYTES = 16 * MIB  # four 640x480 cameras sent raw are under 4 MiB, as base64 JSON under 5 MiB
-DEFAULT_READ_BYTES_PER_S = 32 * MIB  # three raw 224x224 cameras at 50 Hz need 7 MiB/s
+DEFAULT_READ_BYTES_PER_S = 16 * MIB  # three raw 224x224 cameras (as openpi clients send them) at 50 Hz need 7 MiB/s
 MAX_BURST_BYTES = 4 * MIB  # read at once: a request of four raw 640x480 cameras
 READ_PIECE = 1 << 18  # the pacing step
 
