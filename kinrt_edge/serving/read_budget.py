@@ -2,14 +2,14 @@
 
 Receiving costs the server's CPU whether the message is served or refused: two clients sending large messages back to
 back over a fast link keep the server's core busy receiving (BENCHMARKS.md, "Serving"), and a well-behaved client's
-inference waits beside them. Each connection therefore reads at most ``bytes_per_s`` once it has
-spent its burst (``read_burst``: up to 4 MiB), piece by piece, so even one large message arrives at the rate rather than
-in one rush: a robot's requests (a few hundred KB to a few MB, 10-50 Hz) stay within it, while a client that sends more
-is slowed to that rate, its bytes left in its own socket buffer. The
-server's cost of any one client is bounded by the rate, not by the client's link.
+inference waits beside them. Each connection therefore reads at most ``bytes_per_s`` once it has spent its burst
+(``read_burst``: one request, up to 4 MiB), piece by piece, so even one large message arrives at the rate rather than
+in one rush: a robot's requests (a few hundred KB to a few MB, 10-50 Hz) stay within it, while a client that sends
+more is slowed to that rate, its bytes left in its own socket buffer. The server's cost of any one client is bounded
+by the rate, not by the client's link.
 
-A refused message costs its connection a whole burst: small bad requests sent back to back cost the server per
-message, not per byte, and a well-behaved client is not refused twice in a row.
+A refused message costs its connection a whole burst, since small bad requests sent back to back cost the server per
+message, not per byte; a client whose requests are served never pays it.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ class ReadBudget:
         return max(0.0, -self._tokens / self.bytes_per_s)
 
     def refuse(self) -> float:
-        """Charge a refused message as one of the largest size; the seconds to wait before the next is read."""
+        """Charge a refused message a whole burst; the seconds to wait before the next is read."""
         return self.delay_for(self.burst)
 
     async def spend(self, n: int) -> None:

@@ -3,9 +3,9 @@
 Every request gets one reply, in order; a bad request gets ``{"ok": false, "error": ...}`` and the connection goes
 on. A frame longer than ``max_message_bytes`` gets its error reply as soon as its header is read; its body is then
 read and dropped piece by piece (never held), so the stream stays in step and the connection goes on. Every body,
-served or dropped, is read piece by piece within the connection's byte rate (``read_budget``). Each connection decodes and checks its messages in a thread of its own
-(the event loop only moves bytes), so a message that is slow to refuse delays only its own connection; the inference
-worker gets only checked requests.
+served or dropped, is read piece by piece within the connection's byte rate (``read_budget``). Each connection decodes
+and checks its messages in a thread of its own (the event loop only moves bytes), so a message that is slow to refuse
+delays only its own connection; the inference worker gets only checked requests.
 
 With an API key (``serve --api-key``, kinrt_edge/core/api_key.py) a connection's first message must be
 ``{"cmd": "auth", "api_key": "KEY"}``, answered ``{"ok": true}``; any other first message (another key, another cmd, a

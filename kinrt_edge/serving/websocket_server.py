@@ -10,11 +10,11 @@ With an API key (``serve --api-key``, kinrt_edge/core/api_key.py) a handshake wi
 A request that cannot be served is answered with one text frame ``"error: <what is wrong>"`` (openpi-client raises it
 as a RuntimeError) and the connection stays open for the next one; openpi's own server closes it instead. A message
 above ``max_message_bytes`` is refused by the websocket layer itself at its frame header: the connection is closed
-with code 1009 ("message too big"), the rest of the message left unread, and the server goes on. Each connection reads within its byte rate (``read_budget``,
-``PacedConnection``), and the websocket layer holds at most one message unread, so a faster client waits with its
-bytes in its own socket. Each connection decodes and checks its messages in a thread of its
-own, so a message that is slow to refuse delays only its own connection; the inference worker gets only checked
-requests.
+with code 1009 ("message too big"), the rest of the message read at the connection's byte rate and dropped, and the
+server goes on. Each connection reads within its byte rate (``read_budget``, ``PacedConnection``) and holds at most one
+message unread, so a faster client waits with its bytes in its own socket. Each connection decodes and checks its
+messages in a thread of its own, so a message that is slow to refuse delays only its own connection; the inference
+worker gets only checked requests.
 """
 
 from __future__ import annotations
