@@ -9,6 +9,8 @@ ORT's own optimizer does not find in these graphs:
                   ->  ONNX Attention (opset 23: grouped K/V heads and a boolean mask, not causal)
   fuse_rmsnorm    x * 1/sqrt(mean(x^2) + eps) [* gamma]  ->  SimplifiedLayerNormalization, and a residual Add
                   feeding it  ->  com.microsoft SkipSimplifiedLayerNormalization (whose 4th output is the sum)
+  flatten_heads   the expert graphs' attention and rotary on (B, S, heads x hd): their head Reshape/Transpose
+                  pairs dropped (export/head_layout.py)
 
 Why ONNX opset-23 ops for rotary and attention rather than com.microsoft ones: the expert's heads share one K/V head
 (MQA) and attend non-causally to prefix + chunk; GroupQueryAttention is causal only and MultiHeadAttention needs as
@@ -25,6 +27,8 @@ import numpy as np
 import onnx_ir as ir
 import onnxscript.optimizer
 from onnx_ir.passes import common as common_passes
+
+from export.head_layout import flatten_heads
 
 MS = "com.microsoft"
 FOLD_OUTPUT = 4096  # elements: the time constants (W per step) fold, the weights (W x 2h) do not
@@ -320,9 +324,10 @@ def fuse_attention(model: ir.Model) -> int:
 
 def fuse(model: ir.Model) -> dict[str, int]:
     """Every rewrite above, in place, in the order that lets each match: time constants folded first (the norms then
-    take adaRMS's 1 + scale as gamma), rotary before attention (its Concat feeds attention's K), norms last.
-    Returns how many times each fired."""
+    take adaRMS's 1 + scale as gamma), rotary before attention (its Concat feeds attention's K), then the heads'
+    layout of both, norms last. Returns how many times each fired."""
     counts = {"folded": fold_small(model), "rotary": fuse_rotary(model), "attention": fuse_attention(model)}
+    counts["heads_flattened"] = flatten_heads(model)
     counts["rmsnorm"] = fuse_rmsnorm(model, skip=True)
     for cleanup in (common_passes.RemoveUnusedNodesPass(), common_passes.TopologicalSortPass()):
         cleanup(model)
