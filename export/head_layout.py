@@ -117,6 +117,9 @@ class _Rewrite:
         if any(s is None for s in sides) or sides[1][1] != sides[2][1]:
             return False
         (q, q_heads), (k, kv_heads), (v, _) = sides
+        merged = reshape.outputs[0].shape
+        if merged is None or q.shape is None or list(merged) != list(q.shape):  # (B, S, heads x hd), as q comes in
+            return False
         attrs = {**{a.name: a.value for a in node.attributes.values()}, "q_num_heads": q_heads, "kv_num_heads": kv_heads}
         flat = ir.node("Attention", [q, k, v, *node.inputs[3:]], attrs)
         flat.outputs[0].shape, flat.outputs[0].type = reshape.outputs[0].shape, reshape.outputs[0].type
