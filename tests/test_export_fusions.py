@@ -123,3 +123,22 @@ def test_flattened_heads_compute_the_same_actions_with_fewer_kernels(tiny_bundle
         assert np.abs(a - b).max() <= 1e-5, delay
         assert np.abs(b - policy.run_expert(1, feed)).max() <= TOLERANCE, delay  # and the traced graph's actions
     assert kernel_count(paths["3d"], tmp_path) < kernel_count(paths["4d"], tmp_path)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [{"rtc_max_delay": 5}, {"architecture": "pi0", "state_mode": "linear", "norm_mode": "zscore", "num_experts": 0}],
+    ids=["prefix-conditioned", "pi0"],
+)
+def test_other_expert_forms_export_with_flattened_heads(overrides, tmp_path):
+    """A prefix-conditioned model (per-token time constants) and a dense pi0 expert: the export's parity against torch passes
+    on graphs whose attention is in 3-D layout, every step's."""
+    from export.checkpoint import random_checkpoint
+    from export.exporter import export_bundle
+
+    ckpt = random_checkpoint("tiny", seed=4, **overrides)
+    m = export_bundle(ckpt, tmp_path / "bundle", steps=3, merged=False)
+    attention = [n for n in onnx.load(str(m.path(m.experts[0].file)), load_external_data=False).graph.node if n.op_type == "Attention"]
+    assert len(attention) == m.config.depth * m.steps
+    assert all({a.name for a in n.attribute} >= {"q_num_heads", "kv_num_heads"} for n in attention)
+    assert m.parity["end_to_end_max_abs_err"] <= TOLERANCE
