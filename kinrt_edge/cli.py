@@ -168,11 +168,24 @@ def eval_cmd(
     ),
     out: Path = typer.Option(Path("runs/eval"), help="Folder for the episode summaries."),
     threads: Optional[int] = typer.Option(
-        None, min=1, callback=thread_count, help="ONNX Runtime (or torch) intra-op threads (default: all cores)."
+        None,
+        min=1,
+        callback=thread_count,
+        help="ONNX Runtime (or torch) intra-op threads (default: all cores; 1 per worker with --jobs or Ray).",
+    ),
+    jobs: Optional[int] = typer.Option(
+        None, "--jobs", min=1, help="Worker processes playing episodes at once (default: 1, this process; with --ray: all cores)."
+    ),
+    ray: bool = typer.Option(False, "--ray", help="Play the episodes as Ray tasks on a local Ray with --jobs workers (the ray extra)."),
+    ray_address: Optional[str] = typer.Option(
+        None,
+        "--ray-address",
+        help="Play them on the Ray cluster at HOST:PORT (or auto); the bundle must be at the same path on every node.",
     ),
 ):
     """Success per task and on average in the MuJoCo sim (the paper's table), experts per task, router accuracy; JSON output."""
     from kinrt_edge.core.tasks import resolve_tasks
+    from kinrt_edge.sim.episode_pool import EpisodeWorkers
     from kinrt_edge.sim.evaluate import evaluate, save_report
     from kinrt_edge.sim.run import SimRunOptions
 
@@ -189,7 +202,10 @@ def eval_cmd(
         threads=threads,
         out_dir=out,
     )
-    report = evaluate(bundles or [None], options, console, data_dir=data, labels_path=labels, torch_checkpoint=torch_checkpoint)
+    workers = EpisodeWorkers(count=jobs or (cores() if ray else 1), ray=ray, ray_address=ray_address)
+    report = evaluate(
+        bundles or [None], options, console, data_dir=data, labels_path=labels, torch_checkpoint=torch_checkpoint, workers=workers
+    )
     if json_out:
         save_report(json_out, report)
         console.print(f"wrote {escape(str(json_out))}")

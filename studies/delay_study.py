@@ -1,7 +1,7 @@
 """Success against inference delay: how each way of switching chunks holds up as the policy gets slower.
 
     python -m studies delay_study --plain BUNDLE [--rtc BUNDLE] --episodes 20 --seed 10000 \\
-        --delays 0,5,10,20 --chunks 10,25 --jobs 2 --json delay.json --plot delay.png [--data data/demos]
+        --delays 0,5,10,20 --chunks 10,25 --jobs 2 --json delay.json --plot delay.png [--data data/demos] [--ray]
 
 Every cell runs the same held-out seeds in the unpaced sim, where the delay d (ticks between an
 observation and the switch to the chunk computed from it) is imposed exactly, so a slow computer is
@@ -27,14 +27,16 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
+from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from kinrt_edge.runtime.chunk_execution import ChunkExecution
+from kinrt_edge.sim.episode_pool import EpisodeJob, EpisodeWorkers, episode_jobs, play_all
+from kinrt_edge.sim.run import SimRunOptions, report_episode
+from studies.episode_workers import add_worker_flags, workers_from
 
 METHODS = ("synchronous", "async", "async+inpaint", "async+rtc")
 
@@ -68,7 +70,7 @@ def cells(methods, delays, chunks, horizon: int) -> list[Cell]:
     return [Cell(m, d, s) for m, s, d in itertools.product(methods, chunks, delays) if d < s and s + d <= horizon]
 
 
-def run_cell(
+def cell_jobs(
     cell: Cell,
     bundle: Path,
     tasks: tuple[str, ...],
@@ -77,25 +79,19 @@ def run_cell(
     out_dir: Path,
     max_steps: int | None = None,
     base: ChunkExecution = ChunkExecution(),
-) -> dict:
-    """One cell's episodes (in a worker process: one ONNX Runtime thread) -> its figures."""
-    from rich.console import Console
-
-    from kinrt_edge.sim.run import SimRunOptions, run_sim
-
-    chunks = cell.chunks(base)
+) -> list[EpisodeJob]:
+    """One cell's episodes, one ONNX Runtime thread each, tagged with the cell's name."""
     options = SimRunOptions(
         tasks=tasks,
         episodes=episodes,
         seed=seed,
         max_steps=max_steps,
-        chunks=chunks,
+        chunks=cell.chunks(base),
         realtime=False,
         threads=1,
         out_dir=out_dir / cell.name,
     )
-    summaries = run_sim(bundle, options, Console(quiet=True))
-    return {"cell": cell.__dict__, "bundle": str(bundle), "chunk_execution": chunks.to_dict(), **figures(summaries)}
+    return episode_jobs(bundle, options, tag=cell.name)
 
 
 def figures(summaries: list[dict]) -> dict:
@@ -161,7 +157,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--delays", default="0,5,10,20")
     parser.add_argument("--chunks", default="10,25")
     parser.add_argument("--methods", default=",".join(METHODS))
-    parser.add_argument("--jobs", type=int, default=2, help="cells run in parallel, one process and one thread each")
+    add_worker_flags(parser)
     parser.add_argument("--out", type=Path, default=Path("runs/delay_study"))
     parser.add_argument("--json", type=Path)
     parser.add_argument("--plot", type=Path)
@@ -185,30 +181,25 @@ def _methods(args, parser: argparse.ArgumentParser, plain) -> list[str]:
     return methods
 
 
-def _run_cells(todo: list[Cell], args, tasks: tuple[str, ...], base: ChunkExecution, console) -> list[dict]:
-    """Every cell in spawned workers (a child forked from a process that already rendered with EGL hangs in its first
-    render), printed as it comes."""
-    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [
-            pool.submit(
-                run_cell,
-                c,
-                args.rtc if c.method == "async+rtc" else args.plain,
-                tasks,
-                args.episodes,
-                args.seed,
-                args.out,
-                args.max_steps,
-                base,
-            )
-            for c in todo
-        ]
-        results = []
-        for future in futures:
-            results.append(future.result())
-            r = results[-1]
+def _run_cells(todo: list[Cell], args, tasks: tuple[str, ...], base: ChunkExecution, console, workers: EpisodeWorkers) -> list[dict]:
+    """Every cell's episodes on the workers (--jobs, --ray, --ray-address), a cell's line printed when its last episode
+    is in; each episode's summary is written under ``--out``/CELL."""
+    from rich.console import Console
+
+    bundles = {c.name: args.rtc if c.method == "async+rtc" else args.plain for c in todo}
+    jobs = [job for c in todo for job in cell_jobs(c, bundles[c.name], tasks, args.episodes, args.seed, args.out, args.max_steps, base)]
+    left = Counter(job.tag for job in jobs)
+    played: dict[str, list[dict]] = {c.name: [] for c in todo}
+    results, quiet, by_name = {}, Console(quiet=True), {c.name: c for c in todo}
+    for job, summary in play_all(jobs, workers, console, "delay study"):
+        played[job.tag].append(report_episode(summary, job.options.out_dir, quiet))
+        left[job.tag] -= 1
+        if left[job.tag] == 0:
+            cell = by_name[job.tag]
+            r = {"cell": cell.__dict__, "bundle": str(bundles[cell.name]), "chunk_execution": job.options.chunks.to_dict()}
+            results[cell.name] = r = {**r, **figures(played[cell.name])}
             console.print(f"{r['cell']} {100 * r['average_success']:.1f} % max jump {r['max_jump_sent']:.3f}")
-    return results
+    return [results[c.name] for c in todo]
 
 
 def _print_table(report: dict, console) -> None:
@@ -243,6 +234,7 @@ def main(argv: list[str] | None = None) -> None:
 
     parser = _parser()
     args = parser.parse_args(argv)
+    workers = workers_from(args, parser)
     try:
         base = ChunkExecution(crossfade=args.crossfade)  # the CLI's defaults for the rest, refused before any cell runs
     except ConfigError as err:
@@ -254,7 +246,7 @@ def main(argv: list[str] | None = None) -> None:
     todo = cells(methods, [int(d) for d in args.delays.split(",")], [int(s) for s in args.chunks.split(",")], plain.horizon)
     tasks = resolve_tasks(args.task)
     console = Console()
-    results = _run_cells(todo, args, tasks, base, console)
+    results = _run_cells(todo, args, tasks, base, console, workers)
     report = {
         "seed": args.seed,
         "episodes_per_task": args.episodes,

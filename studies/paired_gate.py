@@ -1,6 +1,6 @@
 """The closed-loop gate of a quantized bundle: sim success against its fp32 reference on the same seeds, paired.
 
-    python -m studies paired_gate REFERENCE VARIANT --episodes 30 --seed 10000 --jobs 2 [--json gate.json]
+    python -m studies paired_gate REFERENCE VARIANT --episodes 30 --seed 10000 --jobs 2 [--json gate.json] [--ray]
 
 Both bundles run every task's held-out seeds in the unpaced sim (the same chunk execution, by default the CLI's; one ONNX Runtime
 thread per worker); episode (task, seed) of one is paired with the same episode of the other. Paired binary
@@ -16,12 +16,13 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
-import multiprocessing
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from kinrt_edge.runtime.chunk_execution import ChunkExecution
+from kinrt_edge.sim.episode_pool import EpisodeWorkers, episode_jobs, play_all
+from kinrt_edge.sim.run import SimRunOptions, report_episode
+from studies.episode_workers import add_worker_flags, workers_from
 
 ALPHA = 0.05
 
@@ -70,20 +71,6 @@ def pair(reference: list[dict], variant: list[dict]) -> dict:
     }
 
 
-def run_task(
-    bundle: Path, task: str, episodes: int, seed: int, out_dir: Path, max_steps: int | None, chunks: ChunkExecution = ChunkExecution()
-) -> list[dict]:
-    """One bundle's episodes of one task (in a worker process: one ONNX Runtime thread)."""
-    from rich.console import Console
-
-    from kinrt_edge.sim.run import SimRunOptions, run_sim
-
-    options = SimRunOptions(
-        tasks=(task,), episodes=episodes, seed=seed, max_steps=max_steps, chunks=chunks, realtime=False, threads=1, out_dir=out_dir
-    )
-    return run_sim(bundle, options, Console(quiet=True))
-
-
 def run_gate(
     reference: Path,
     variant: Path,
@@ -91,19 +78,32 @@ def run_gate(
     episodes: int,
     seed: int,
     out_dir: Path,
-    jobs: int = 2,
+    workers: EpisodeWorkers = EpisodeWorkers(count=2),
     max_steps: int | None = None,
     chunks: ChunkExecution = ChunkExecution(),
 ) -> dict:
-    """Both bundles on the same episodes, (bundle, task) pairs spread over ``jobs`` spawned workers: the report."""
+    """Both bundles on the same episodes, every episode on ``workers`` (one ONNX Runtime thread each): the report.
+    Each summary is written under ``out_dir``/reference|variant/TASK."""
+    from rich.console import Console
+
     runs = {"reference": reference, "variant": variant}
-    # spawned, not forked: a child forked from a process that already rendered (EGL) hangs in its first render
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {
-            (name, task): pool.submit(run_task, path, task, episodes, seed, out_dir / name / task, max_steps, chunks)
-            for (name, path), task in itertools.product(runs.items(), tasks)
-        }
-        summaries = {name: [s for (n, _), f in futures.items() if n == name for s in f.result()] for name in runs}
+    jobs = []
+    for (name, path), task in itertools.product(runs.items(), tasks):
+        options = SimRunOptions(
+            tasks=(task,),
+            episodes=episodes,
+            seed=seed,
+            max_steps=max_steps,
+            chunks=chunks,
+            realtime=False,
+            threads=1,
+            out_dir=out_dir / name / task,
+        )
+        jobs += episode_jobs(path, options, tag=name)
+    summaries: dict[str, list[dict]] = {name: [] for name in runs}
+    quiet = Console(quiet=True)
+    for job, summary in play_all(jobs, workers, Console(stderr=True), "paired gate"):
+        summaries[job.tag].append(report_episode(summary, job.options.out_dir, quiet))
     report = pair(summaries["reference"], summaries["variant"])
     return {
         "reference": str(reference),
@@ -129,15 +129,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--task", default="all")
     parser.add_argument("--episodes", type=int, default=30, help="episodes per task (seeds seed, seed+1, ...)")
     parser.add_argument("--seed", type=int, default=10_000)
-    parser.add_argument("--jobs", type=int, default=2, help="worker processes, one thread each")
+    add_worker_flags(parser)
     parser.add_argument("--max-steps", type=int, help="control ticks per episode (default: each task's budget)")
     parser.add_argument("--out", type=Path, default=Path("runs/paired_gate"))
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
+    workers = workers_from(args, parser)
     for path in (args.reference, args.variant):
         load_bundle(path)  # a broken bundle is one clear error before any episode runs
     tasks = resolve_tasks(args.task)
-    report = run_gate(args.reference, args.variant, tasks, args.episodes, args.seed, args.out, args.jobs, args.max_steps)
+    report = run_gate(args.reference, args.variant, tasks, args.episodes, args.seed, args.out, workers, args.max_steps)
     table = Table(title=f"closed-loop gate: {args.variant} against {args.reference} ({args.episodes} paired episodes per task)")
     for column in ("task", "reference", "variant", "ref only", "variant only", "McNemar p"):
         table.add_column(column)

@@ -105,6 +105,6 @@ def test_the_studies_take_the_same_object_and_its_defaults():
     assert cell.chunks(base) == ChunkExecution(actions_per_chunk=10, delay=3, rtc=True, crossfade=4, adaptive_delay=False)
     assert delay_study.Cell("synchronous", 3, 10).chunks(base).crossfade == 0  # a stopped robot has nothing to blend from
     assert delay_study._parser().parse_args(["--plain", "b"]).crossfade == ChunkExecution().crossfade
-    for fn in (delay_study.run_cell, paired_gate.run_task, paired_gate.run_gate):
+    for fn in (delay_study.cell_jobs, paired_gate.run_gate):
         defaults = [p.default for p in inspect.signature(fn).parameters.values() if isinstance(p.default, ChunkExecution)]
         assert defaults == [ChunkExecution()], fn.__name__

@@ -9,6 +9,7 @@
     run.py       `kinrt-edge run --sim`
     collect.py   `kinrt-edge collect`: scripted demonstrations into a dataset folder
     evaluate.py  `kinrt-edge eval`: success per task, experts per task, router accuracy
+    episode_pool.py  episodes in this process, a spawned process pool or on Ray (eval, the sim studies)
 
 Importing this package picks the OpenGL backend (EGL, else OSMesa) before
 mujoco loads, so rendering works headless.

@@ -1,7 +1,8 @@
 """`kinrt-edge eval [BUNDLE...] --task all --episodes N --seed S`: sim success rates shaped like the paper's table.
 
-Every bundle runs the same (task, seed) episodes through `run_sim` (the same executor and
-safety layer as `run --sim`, without real-time pacing). Per bundle: successes per task and
+Every bundle runs the same (task, seed) episodes, each played as `run --sim` plays it (the same executor and
+safety layer, without real-time pacing), in this process, a local process pool (``--jobs N``) or on Ray
+(``--ray``, ``--ray-address``; sim/episode_pool.py). Per bundle: successes per task and
 their average, the histogram of experts chosen per task, and, when a held-out
 demonstration set and the clustering are given, the router's accuracy against the
 kinematic archetype labels of those frames (the labels come from the saved scaler/PCA/
@@ -19,13 +20,15 @@ from rich.markup import escape
 from rich.table import Table
 
 from kinrt_edge.core import tasks as task_names
+from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.core.fsio import write_json
 from kinrt_edge.data.archetypes import load_labels
 from kinrt_edge.data.dataset_sources import open_dataset
 from kinrt_edge.plugins import training_side
 from kinrt_edge.runtime.bundle import load_bundle, resolve_bundle
 from kinrt_edge.runtime.policy import Policy
-from kinrt_edge.sim.run import SimRunOptions, run_sim
+from kinrt_edge.sim.episode_pool import EpisodeWorkers, episode_jobs, play_all
+from kinrt_edge.sim.run import SimRunOptions, print_summary_table, report_episode, run_sim
 
 
 def router_accuracy(bundle: Path, data_dir: Path, labels_path: Path, max_frames: int = 2000, seed: int = 0) -> dict:
@@ -75,17 +78,18 @@ def evaluate(
     data_dir: Path | None = None,
     labels_path: Path | None = None,
     torch_checkpoint: Path | None = None,
+    workers: EpisodeWorkers = EpisodeWorkers(),
 ) -> dict:
-    """Evaluate each bundle (None: the embedded default); with ``torch_checkpoint``, the torch policy runs
-    instead, using the first bundle's manifest."""
+    """Evaluate each bundle (None: the embedded default) on ``workers``; with ``torch_checkpoint``, the torch policy runs
+    instead, in this process, using the first bundle's manifest."""
+    if torch_checkpoint:
+        if workers != EpisodeWorkers():
+            raise ConfigError("--torch plays its episodes in this process: leave out --jobs, --ray and --ray-address")
+        played = _play_torch(resolve_bundle(bundles[0]), torch_checkpoint, options, console)
+    else:
+        played = _play_bundles(list(dict.fromkeys(map(resolve_bundle, bundles))), options, console, workers)
     results = {}
-    for bundle in map(resolve_bundle, bundles):
-        name = f"torch:{Path(torch_checkpoint).name}" if torch_checkpoint else str(bundle)
-        console.print(f"[bold]evaluating[/] {escape(name)}")  # paths may hold [brackets]
-        policy = TorchSimPolicy(torch_checkpoint, bundle, options.threads) if torch_checkpoint else None
-        summaries = run_sim(
-            bundle, replace(options, out_dir=options.out_dir / Path(name).name), console, policy=policy, label=f"eval {Path(name).name}"
-        )
+    for name, (bundle, summaries) in played.items():
         per_task: dict[str, dict] = {}
         for s in summaries:
             row = per_task.setdefault(s["task"], {"successes": 0, "episodes": 0, "experts": {}})
@@ -111,6 +115,37 @@ def evaluate(
     }
     _print(report, console)
     return report
+
+
+def _play_torch(bundle: Path, checkpoint: Path, options: SimRunOptions, console: Console) -> dict[str, tuple[Path, list[dict]]]:
+    name = f"torch:{Path(checkpoint).name}"
+    console.print(f"[bold]evaluating[/] {escape(name)}")  # paths may hold [brackets]
+    policy = TorchSimPolicy(checkpoint, bundle, options.threads)
+    summaries = run_sim(bundle, replace(options, out_dir=options.out_dir / Path(name).name), console, policy=policy, label=f"eval {name}")
+    return {name: (bundle, summaries)}
+
+
+def _play_bundles(
+    bundles: list[Path], options: SimRunOptions, console: Console, workers: EpisodeWorkers
+) -> dict[str, tuple[Path, list[dict]]]:
+    """Every bundle's episodes in one pool, each summary written and printed as it comes, then per bundle in
+    (task, seed) order: its table and summary.json. Workers get one ONNX Runtime thread each unless told."""
+    if (workers.count > 1 or workers.uses_ray) and options.threads is None:
+        options = replace(options, threads=1)
+    jobs = [job for bundle in bundles for job in episode_jobs(bundle, options, tag=str(bundle))]
+    names = ", ".join(escape(str(b)) for b in bundles)  # paths may hold [brackets]
+    console.print(f"[bold]evaluating[/] {names}: {len(jobs)} episodes in {escape(workers.describe())}")
+    played: dict[str, list[dict]] = {str(b): [] for b in bundles}
+    for job, summary in play_all(jobs, workers, console, "eval"):
+        played[job.tag].append(report_episode(summary, options.out_dir / Path(job.tag).name, console))
+    order = {task: i for i, task in enumerate(options.tasks)}
+    for bundle in bundles:
+        summaries = sorted(played[str(bundle)], key=lambda s: (order[s["task"]], s["seed"]))
+        played[str(bundle)] = summaries
+        console.print(f"[bold]{escape(str(bundle))}[/]")
+        print_summary_table(summaries, console)
+        write_json(options.out_dir / bundle.name / "summary.json", {"bundle": str(bundle), "episodes": summaries})
+    return {str(b): (b, played[str(b)]) for b in bundles}
 
 
 def _print(report: dict, console: Console) -> None:

@@ -98,7 +98,7 @@ def run_sim(
                     console.print(f"[yellow]warning:[/] the video was not written: {escape(str(err))}")
                 video_error = err
     # a failed video must not cost the run's summary: write it, then report the video
-    _print_table(summaries, console)
+    print_summary_table(summaries, console)
     write_json(options.out_dir / "summary.json", {"bundle": str(resolve_bundle(bundle)), "episodes": summaries})
     if video_error is not None:
         raise video_error
@@ -117,7 +117,7 @@ def _run_task(
     advance=lambda text: None,
 ) -> list[dict]:
     task = sim.task
-    budget = options.max_steps or round(task.max_steps * control_hz / DEFAULT_CONTROL_HZ)
+    budget = episode_budget(task, options, control_hz)
     summaries = []
     console.print(f"{escape(task.name)}: prompt {escape(repr(prompt))}")  # the one sent, also in each episode summary
     with ChunkExecutor(
@@ -130,41 +130,50 @@ def _run_task(
     ) as executor:
         for episode in range(options.episodes):
             seed = options.seed + episode
-            sim.reset(seed)
 
             def on_step(step, target, seed=seed):  # the recorder copies the physics state: cheap
                 recorder.submit(sim.model, sim.data, f"{task.name}  seed {seed}  step {step + 1}/{budget}")
 
-            stats = executor.run_episode(
-                prompt, budget, stop_when=lambda: sim.succeeded, seed=seed, on_step=on_step if recorder is not None else None
-            )
-            summaries.append(_report(sim, prompt, seed, stats, options, console))
+            summary = play_episode(executor, sim, prompt, seed, budget, on_step=on_step if recorder is not None else None)
+            summaries.append(report_episode(summary, options.out_dir, console))
             advance(f"{task.name} seed {seed} done")
     return summaries
 
 
-def _report(sim: DIYRobotSim, prompt: str, seed: int, stats, options: SimRunOptions, console: Console) -> dict:
-    task = sim.task
-    summary = {
-        "task": task.name,
+def episode_budget(task, options: SimRunOptions, control_hz: float) -> int:
+    """Control steps one episode may take: ``options.max_steps``, else the task's budget at this rate."""
+    return options.max_steps or round(task.max_steps * control_hz / DEFAULT_CONTROL_HZ)
+
+
+def play_episode(executor: ChunkExecutor, sim: DIYRobotSim, prompt: str, seed: int, budget: int, on_step=None) -> dict:
+    """One episode from ``sim.reset(seed)`` -> its summary; what it plays depends on the task, seed and options alone
+    (the episode pools run episodes one by one in any order and process and get the same outcomes)."""
+    sim.reset(seed)
+    stats = executor.run_episode(prompt, budget, stop_when=lambda: sim.succeeded, seed=seed, on_step=on_step)
+    return {
+        "task": sim.task.name,
         "prompt": prompt,  # the one the policy got
         "seed": seed,
         "success": bool(sim.succeeded),
         **stats.summary(),
         "sim_warnings": sim.warnings(),
     }
-    write_json(options.out_dir / f"{task.name}_seed{seed}.json", summary)
+
+
+def report_episode(summary: dict, out_dir: Path, console: Console) -> dict:
+    """Write an episode's summary as ``out_dir/TASK_seedS.json`` and print its line; returns it."""
+    write_json(out_dir / f"{summary['task']}_seed{summary['seed']}.json", summary)
     latency = summary["latency_ms"].get("infer") or {}
     mark = "[green]success[/]" if summary["success"] else "[red]fail[/]"
     console.print(
-        f"{escape(task.name)} seed {seed}: {mark} in {summary['steps']} steps, "
+        f"{escape(summary['task'])} seed {summary['seed']}: {mark} in {summary['steps']} steps, "
         f"{sum(summary['interventions'].values())} interventions, "
         f"{summary['rejected_chunks']} rejected chunks, infer p50 {latency.get('p50', float('nan')):.1f} ms"
     )
     return summary
 
 
-def _print_table(summaries: list[dict], console: Console) -> None:
+def print_summary_table(summaries: list[dict], console: Console) -> None:
     table = Table(title="run --sim")
     for column in ("task", "success", "steps (mean)", "interventions", "infer p50 ms", "max boundary jump rad"):
         table.add_column(column)
