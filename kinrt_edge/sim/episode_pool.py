@@ -33,8 +33,12 @@ from rich.console import Console
 
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.runtime.bundle import load_bundle
+from kinrt_edge.runtime.executor import ChunkExecutor
+from kinrt_edge.runtime.policy import Policy
+from kinrt_edge.safety import SafetyLayer
+from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim
 from kinrt_edge.sim.progress import episode_bar
-from kinrt_edge.sim.run import SimRunOptions, task_prompts
+from kinrt_edge.sim.run import SimRunOptions, episode_budget, play_episode, task_prompts
 
 RAY_INSTALL = "pip install 'kinrt-edge[ray]'"
 
@@ -75,11 +79,11 @@ def episode_jobs(bundle: Path, options: SimRunOptions, tag: str = "") -> list[Ep
 def play_all(jobs: list[EpisodeJob], workers: EpisodeWorkers, console: Console, label: str) -> Iterator[tuple[EpisodeJob, dict]]:
     """Each job's episode summary, as it finishes (in any order), with a progress bar over all of them. Every bundle's
     prompts are checked here first, so a prompt too long is one error before any worker starts."""
+    check_workers(workers)
     for bundle in {job.bundle for job in jobs}:
         manifest = load_bundle(bundle)
         for options in {job.options for job in jobs if job.bundle == bundle}:
             task_prompts(manifest, replace(options, tasks=tuple(sorted({j.task for j in jobs if j.bundle == bundle}))))
-    check_workers(workers)  # before the prompts' check loads anything
     if workers.uses_ray:
         results = _on_ray(jobs, workers)
     elif workers.count == 1:
@@ -99,12 +103,6 @@ _loaded: dict[tuple, object] = {}  # what a worker process loaded, kept for its 
 def play(job: EpisodeJob, loaded: dict | None = None) -> dict:
     """Play one episode (in whichever process runs it) -> its summary; ``loaded`` keeps the policy, safety layer
     and scenes for the next episode (default: this process's own)."""
-    from kinrt_edge.runtime.executor import ChunkExecutor
-    from kinrt_edge.runtime.policy import Policy
-    from kinrt_edge.safety import SafetyLayer
-    from kinrt_edge.sim.env import DEFAULT_CONTROL_HZ, DIYRobotSim
-    from kinrt_edge.sim.run import episode_budget, play_episode
-
     loaded = _loaded if loaded is None else loaded
 
     def _kept(key: tuple, make):
@@ -178,7 +176,8 @@ def check_workers(workers: EpisodeWorkers):
 
 def _connect(ray, workers: EpisodeWorkers) -> None:
     if workers.ray_address is None:
-        ray.init(address="local", num_cpus=workers.count, include_dashboard=False, logging_level="warning")
+        # the workers print nothing of ours; Ray's own forwarded lines (its metrics agent's, in 2.53) would bury the episodes'
+        ray.init(address="local", num_cpus=workers.count, include_dashboard=False, logging_level="warning", log_to_driver=False)
         return
     try:
         ray.init(address=workers.ray_address, logging_level="warning")
@@ -201,7 +200,7 @@ def _on_ray(jobs: list[EpisodeJob], workers: EpisodeWorkers) -> Iterator[tuple[E
                 try:
                     summary = ray.get(ref)
                 except ray.exceptions.RayTaskError as err:  # the worker's own error, not Ray's wrapper of it
-                    raise err.cause if isinstance(err.cause, Exception) else err from None
+                    raise (err.cause if isinstance(err.cause, Exception) else err) from None
                 yield job, summary
     finally:
         for ref in pending:
