@@ -197,7 +197,8 @@ def _run_cells(todo: list[Cell], args, tasks: tuple[str, ...], base: ChunkExecut
         if left[job.tag] == 0:
             cell = by_name[job.tag]
             r = {"cell": cell.__dict__, "bundle": str(bundles[cell.name]), "chunk_execution": job.options.chunks.to_dict()}
-            results[cell.name] = r = {**r, **figures(played[cell.name])}
+            in_order = sorted(played[cell.name], key=lambda s: (tasks.index(s["task"]), s["seed"]))  # not as they finished
+            results[cell.name] = r = {**r, **figures(in_order)}
             console.print(f"{r['cell']} {100 * r['average_success']:.1f} % max jump {r['max_jump_sent']:.3f}")
     return [results[c.name] for c in todo]
 
