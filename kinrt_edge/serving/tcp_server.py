@@ -60,7 +60,7 @@ class TcpPolicyServer:
         self.service, self.max_message_bytes, self.api_key = service, max_message_bytes, api_key
         self.read_bytes_per_s = read_bytes_per_s
         self._server: asyncio.Server | None = None
-        self._writers: set[asyncio.StreamWriter] = set()
+        self._handlers: set[asyncio.Task] = set()  # one per open connection
 
     async def start(self, host: str, port: int) -> int:
         self._server = await asyncio.start_server(self._handle, host, port)
@@ -69,8 +69,9 @@ class TcpPolicyServer:
     async def stop(self) -> None:
         if self._server is not None:
             self._server.close()
-            for writer in list(self._writers):
-                writer.close()
+            for handler in list(self._handlers):  # one may be waiting for its byte rate, not for its socket
+                handler.cancel()
+            await asyncio.gather(*self._handlers, return_exceptions=True)
             await self._server.wait_closed()
 
     def _gives_the_key(self, body: bytes) -> bool:
@@ -104,7 +105,7 @@ class TcpPolicyServer:
         return {"ok": True, **await self.service.infer_async(request)}
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self._writers.add(writer)
+        self._handlers.add(asyncio.current_task())
         decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinrt-decode")
         loop = asyncio.get_running_loop()
         prev_total_ms = None
@@ -156,5 +157,5 @@ class TcpPolicyServer:
             log.info("client disconnected (%s)", err)
         finally:
             decoder.shutdown(wait=False, cancel_futures=True)
-            self._writers.discard(writer)
+            self._handlers.discard(asyncio.current_task())
             writer.close()
