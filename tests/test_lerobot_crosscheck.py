@@ -14,7 +14,8 @@ into a virtual environment cached across sessions in pytest's cache (`.pytest_ca
 torch comes from this interpreter's site-packages (a `.pth` appended after the venv's own, so no CUDA build is
 downloaded). PyPI's torchvision is CUDA-linked and cannot load against torch+cpu, so an import-only stand-in
 satisfies `ledataset`'s module-level `import torchvision`; frames are decoded by the oracle with PyAV (LeRobot's own
-video dependency) at the timestamps LeRobotDataset computes, within its tolerance. No pip: skipped with pip's reason.
+video dependency) at the timestamps LeRobotDataset computes, within its tolerance. No pip: the test fails with pip's
+reason (the package index is part of this suite's environment).
 """
 
 import math
@@ -55,10 +56,10 @@ def oracle_python(request, tmp_path_factory) -> Path:
             subprocess.run([sys.executable, "-m", "venv", "--clear", str(venv)], check=True, capture_output=True, timeout=120)
             pip = subprocess.run([str(python), "-m", "pip", "install", "-q", PACKAGE], capture_output=True, text=True, timeout=900)
         except (subprocess.SubprocessError, OSError) as err:
-            pytest.skip(f"pip failed: cannot build the {PACKAGE} venv ({err})")
+            pytest.fail(f"pip failed: cannot build the {PACKAGE} venv ({err})")  # the index is part of the suite's environment
         if pip.returncode != 0:
             last = (pip.stderr.strip().splitlines() or ["no output"])[-1]
-            pytest.skip(f"pip failed: {PACKAGE} did not install ({last})")
+            pytest.fail(f"pip failed: {PACKAGE} did not install from the package index ({last})")
         site = Path(
             subprocess.run(
                 [str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], capture_output=True, text=True, check=True
@@ -72,7 +73,7 @@ def oracle_python(request, tmp_path_factory) -> Path:
             [str(python), "-c", "import ledataset.datasets.lerobot_dataset"], capture_output=True, text=True, timeout=300
         )
         if check.returncode != 0:
-            pytest.skip(f"pip failed: {PACKAGE} installed but does not import ({(check.stderr.strip().splitlines() or ['?'])[-1]})")
+            pytest.fail(f"pip failed: {PACKAGE} installed but does not import ({(check.stderr.strip().splitlines() or ['?'])[-1]})")
         done.write_text(PACKAGE)
     return python
 

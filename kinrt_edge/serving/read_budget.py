@@ -3,8 +3,8 @@
 Receiving costs the server's CPU whether the message is served or refused: two clients sending large messages back to
 back over a fast link keep the server's core busy receiving (BENCHMARKS.md, "Serving"), and a well-behaved client's
 inference waits beside them. Each connection therefore reads at most ``bytes_per_s`` once it has spent its burst
-(``read_burst``: one request, up to 4 MiB), piece by piece, so even one large message arrives at the rate rather than
-in one rush: a robot's requests (a few hundred KB to a few MB, 10-50 Hz) stay within it, while a client that sends
+(one request, up to 4 MiB), piece by piece, so even one large message arrives at the rate rather than
+in one rush: a robot's requests (a few hundred KB to a few MB, one per chunk) stay within it, while a client that sends
 more is slowed to that rate, its bytes left in its own socket buffer. The server's cost of any one client is bounded
 by the rate, not by the client's link.
 
@@ -16,17 +16,25 @@ from __future__ import annotations
 
 import asyncio
 import time
+from dataclasses import dataclass
 
 MIB = 1 << 20
 DEFAULT_MAX_MESSAGE_BYTES = 16 * MIB  # four 640x480 cameras sent raw are under 4 MiB, as base64 JSON under 5 MiB
-DEFAULT_READ_BYTES_PER_S = 16 * MIB  # three raw 224x224 cameras (as openpi clients send them) at 50 Hz need 7 MiB/s
+DEFAULT_READ_BYTES_PER_S = 16 * MIB  # 37 requests a second of three raw 224x224 cameras (as openpi clients send them)
 MAX_BURST_BYTES = 4 * MIB  # read at once: a request of four raw 640x480 cameras
 READ_PIECE = 1 << 18  # the pacing step
 
 
-def read_burst(max_message_bytes: int) -> int:
-    """The bytes a connection may read at once: one request, up to ``MAX_BURST_BYTES``."""
-    return min(max_message_bytes, MAX_BURST_BYTES)
+@dataclass(frozen=True)
+class ReadLimits:
+    """A server's limits for each of its connections."""
+
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES  # larger messages are refused at their header
+    bytes_per_s: float = DEFAULT_READ_BYTES_PER_S
+
+    def budget(self) -> ReadBudget:
+        """A new connection's budget: a burst of one request (up to ``MAX_BURST_BYTES``), then the rate."""
+        return ReadBudget(self.bytes_per_s, min(self.max_message_bytes, MAX_BURST_BYTES))
 
 
 class ReadBudget:

@@ -14,7 +14,7 @@ from kinrt_edge.core.api_key import API_KEY_ENV, check_api_key
 from kinrt_edge.core.errors import ConfigError
 from kinrt_edge.runtime.bundle import resolve_bundle
 from kinrt_edge.runtime.policy import Policy
-from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S
+from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S, ReadLimits
 from kinrt_edge.serving.server_loop import serve_forever
 from kinrt_edge.serving.service import PolicyService
 from kinrt_edge.serving.tcp_server import TcpPolicyServer
@@ -51,7 +51,7 @@ def make_server(policy, options: ServeOptions):
     table = None if options.motors is None else MotorTable.load(options.motors)  # only its gripper scales are read
     api_key = check_api_key(options.api_key)
     service = PolicyService(policy, options.units, table)
-    return PROTOCOLS[options.protocol](service, options.max_message_bytes, api_key, options.read_bytes_per_s)
+    return PROTOCOLS[options.protocol](service, ReadLimits(options.max_message_bytes, options.read_bytes_per_s), api_key)
 
 
 def serve(bundle: Path | None, options: ServeOptions, console: Console) -> None:

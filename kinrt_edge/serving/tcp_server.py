@@ -1,7 +1,7 @@
 """The DIYRobot's TCP policy protocol (``serve --protocol diyrobot-tcp``; the wire is in ``diyrobot_wire``).
 
 Every request gets one reply, in order; a bad request gets ``{"ok": false, "error": ...}`` and the connection goes
-on. A frame longer than ``max_message_bytes`` gets its error reply as soon as its header is read; its body is then
+on. A frame longer than ``limits.max_message_bytes`` gets its error reply as soon as its header is read; its body is then
 read and dropped piece by piece (never held), so the stream stays in step and the connection goes on. Every body,
 served or dropped, is read piece by piece within the connection's byte rate (``read_budget``). Each connection decodes
 and checks its messages in a thread of its own (the event loop only moves bytes), so a message that is slow to refuse
@@ -23,7 +23,7 @@ from concurrent.futures import ThreadPoolExecutor
 from kinrt_edge.core.api_key import key_matches
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.serving.diyrobot_wire import HEADER, decode_observation, frame, parse_message
-from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S, READ_PIECE, ReadBudget, read_burst
+from kinrt_edge.serving.read_budget import READ_PIECE, ReadBudget, ReadLimits
 from kinrt_edge.serving.request import Request
 from kinrt_edge.serving.service import PolicyService, RequestError
 
@@ -50,15 +50,8 @@ async def _read_paced(reader: asyncio.StreamReader, length: int, budget: ReadBud
 class TcpPolicyServer:
     protocol = "diyrobot-tcp"
 
-    def __init__(
-        self,
-        service: PolicyService,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        api_key: str | None = None,
-        read_bytes_per_s: float = DEFAULT_READ_BYTES_PER_S,
-    ):
-        self.service, self.max_message_bytes, self.api_key = service, max_message_bytes, api_key
-        self.read_bytes_per_s = read_bytes_per_s
+    def __init__(self, service: PolicyService, limits: ReadLimits = ReadLimits(), api_key: str | None = None):
+        self.service, self.limits, self.api_key = service, limits, api_key
         self._server: asyncio.Server | None = None
         self._handlers: set[asyncio.Task] = set()  # one per open connection
 
@@ -110,7 +103,7 @@ class TcpPolicyServer:
         loop = asyncio.get_running_loop()
         prev_total_ms = None
         authenticated = self.api_key is None
-        budget = ReadBudget(self.read_bytes_per_s, read_burst(self.max_message_bytes))
+        budget = self.limits.budget()
         try:
             while True:
                 try:
@@ -118,7 +111,7 @@ class TcpPolicyServer:
                 except asyncio.IncompleteReadError:
                     return  # the client hung up between messages
                 start = time.perf_counter()
-                limit = self.max_message_bytes if authenticated else AUTH_MESSAGE_BYTES
+                limit = self.limits.max_message_bytes if authenticated else AUTH_MESSAGE_BYTES
                 if length > limit:
                     error = f"a message of {length} bytes is over this server's limit of {limit}"
                     if not authenticated:  # a client without the key is not read further

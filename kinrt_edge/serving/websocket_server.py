@@ -9,7 +9,7 @@ With an API key (``serve --api-key``, kinrt_edge/core/api_key.py) a handshake wi
 
 A request that cannot be served is answered with one text frame ``"error: <what is wrong>"`` (openpi-client raises it
 as a RuntimeError) and the connection stays open for the next one; openpi's own server closes it instead. A message
-above ``max_message_bytes`` is refused by the websocket layer itself at its frame header: the connection is closed
+above ``limits.max_message_bytes`` is refused by the websocket layer itself at its frame header: the connection is closed
 with code 1009 ("message too big"), the rest of the message read at the connection's byte rate and dropped, and the
 server goes on. Each connection reads within its byte rate (``read_budget``, ``PacedConnection``) and holds at most one
 message unread, so a faster client waits with its bytes in its own socket. Each connection decodes and checks its
@@ -32,7 +32,7 @@ from websockets.frames import CloseCode
 from kinrt_edge.core.api_key import SCHEME, authorization_matches
 from kinrt_edge.core.errors import ObservationError
 from kinrt_edge.runtime.msgpack_numpy import packb, unpackb
-from kinrt_edge.serving.read_budget import DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_READ_BYTES_PER_S, ReadBudget, read_burst
+from kinrt_edge.serving.read_budget import ReadBudget, ReadLimits
 from kinrt_edge.serving.request import Request
 from kinrt_edge.serving.service import PolicyService, RequestError
 
@@ -98,15 +98,8 @@ class PacedConnection(ServerConnection):
 class WebsocketPolicyServer:
     protocol = "openpi"
 
-    def __init__(
-        self,
-        service: PolicyService,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        api_key: str | None = None,
-        read_bytes_per_s: float = DEFAULT_READ_BYTES_PER_S,
-    ):
-        self.service, self.max_message_bytes, self.api_key = service, max_message_bytes, api_key
-        self.read_bytes_per_s = read_bytes_per_s
+    def __init__(self, service: PolicyService, limits: ReadLimits = ReadLimits(), api_key: str | None = None):
+        self.service, self.limits, self.api_key = service, limits, api_key
         self._server: Server | None = None
 
     async def start(self, host: str, port: int) -> int:
@@ -116,7 +109,7 @@ class WebsocketPolicyServer:
             host,
             port,
             compression=None,
-            max_size=self.max_message_bytes,
+            max_size=self.limits.max_message_bytes,
             max_queue=1,  # reading pauses while a message waits unread
             create_connection=self._connection,  # reads within the connection's byte rate
             process_request=self._process_request,
@@ -124,7 +117,7 @@ class WebsocketPolicyServer:
         return self._server.sockets[0].getsockname()[1]
 
     def _connection(self, *args, **kwargs) -> PacedConnection:
-        return PacedConnection(*args, budget=ReadBudget(self.read_bytes_per_s, read_burst(self.max_message_bytes)), **kwargs)
+        return PacedConnection(*args, budget=self.limits.budget(), **kwargs)
 
     def _process_request(self, connection: ServerConnection, request):
         """Before the handshake: the health check, and the API key (None: go on with the handshake)."""

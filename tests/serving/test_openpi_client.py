@@ -55,7 +55,8 @@ def openpi_python(request, tmp_path_factory) -> Path:
             [str(python), "-m", "pip", "install", "-q", "openpi-client", "typing_extensions"], capture_output=True, text=True, timeout=600
         )
         if pip.returncode != 0:
-            pytest.skip(f"pip cannot install openpi-client here (rc {pip.returncode}): {pip.stderr.strip()[-500:]}")
+            # the package index is part of this suite's environment (.ci/run installs from it too): no install, no pass
+            pytest.fail(f"pip could not install openpi-client from the package index (rc {pip.returncode}): {pip.stderr.strip()[-500:]}")
         done.write_text("openpi-client typing_extensions\n")
     return python
 
